@@ -1,0 +1,29 @@
+"""The ``radocc`` command line."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from radocc import __version__
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="radocc", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"radocc {__version__}")
+    sub = parser.add_subparsers(dest="command")
+    from radocc.commands import render as render_cmd
+
+    render_cmd.add_parser(sub)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"radocc {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the ``radocc`` CLI, one module each."""

@@ -1,0 +1,76 @@
+"""``radocc render``: render an Occ3D label file from the six cameras to a PNG (depth + semantics)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from radocc.classes import FREE, NUM_CLASSES
+from radocc.data.cameras import CAMERA_NAMES, nuscenes_rig
+from radocc.ops import Rays, VoxelGrid, density_from_labels, generate_rays, render_volume
+
+
+def load_occ3d_labels(path: str | Path) -> dict[str, np.ndarray]:
+    """Read an Occ3D ``labels.npz`` (semantics, mask_lidar, mask_camera; uint8 (200, 200, 16))."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        with np.load(path) as data:
+            out = {k: data[k] for k in data.files}
+    except Exception as err:  # zipfile.BadZipFile, EOFError, ValueError ...
+        raise ValueError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from err
+    if "semantics" not in out:
+        raise ValueError(f"{path}: missing key 'semantics' (has {sorted(out)})")
+    sem = out["semantics"]
+    if sem.ndim != 3:
+        raise ValueError(f"{path}: 'semantics' must be (X, Y, Z), got shape {sem.shape}")
+    if sem.max(initial=0) > FREE:
+        raise ValueError(f"{path}: 'semantics' has label {int(sem.max())}, expected 0..{FREE}")
+    return out
+
+
+def render_labels(
+    semantics: np.ndarray, grid: VoxelGrid, height: int, width: int, camera_height: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (6, H, W) and class (6, H, W) of a label volume seen from the nuScenes-like rig."""
+    labels = torch.from_numpy(semantics.astype(np.int64))
+    dens = density_from_labels(labels[None])
+    onehot = F.one_hot(labels, NUM_CLASSES).permute(3, 0, 1, 2)[None, :FREE].float()
+    K, T = nuscenes_rig(height, width)
+    if camera_height is not None:
+        T[:, 2, 3] = camera_height
+    o, d = generate_rays(K[None], T[None], height, width)
+    n = o.numel() // 3
+    rays = Rays(o.reshape(-1, 3), d.reshape(-1, 3), torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.long))
+    out = render_volume(dens, onehot, rays, grid, sampler="voxel")
+    depth = torch.where(out.escaped < 0.5, out.depth, torch.nan).view(6, height, width)
+    cls = torch.where(out.escaped < 0.5, out.semantics.argmax(-1), FREE).view(6, height, width)
+    return depth.numpy(), cls.numpy()
+
+
+def run(args: argparse.Namespace) -> int:
+    from radocc.vis.figures import camera_grid_figure
+
+    data = load_occ3d_labels(args.labels)
+    grid = VoxelGrid.occ3d()
+    if tuple(data["semantics"].shape) != grid.shape:
+        raise ValueError(f"{args.labels}: semantics shape {data['semantics'].shape} is not the Occ3D grid {grid.shape}")
+    depth, cls = render_labels(data["semantics"], grid, args.height, args.width, args.camera_height)
+    out = Path(args.out)
+    camera_grid_figure(depth, cls, CAMERA_NAMES, out, title=f"{args.labels}: rendered depth and class")
+    print(f"wrote {out}")
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("render", help="render an Occ3D labels.npz from six nuScenes-like cameras to a PNG")
+    p.add_argument("--labels", required=True, help="path to an Occ3D labels.npz")
+    p.add_argument("--out", default="render.png", help="output PNG")
+    p.add_argument("--height", type=int, default=192)
+    p.add_argument("--width", type=int, default=352)
+    p.add_argument("--camera-height", type=float, default=None, help="override the cameras' height (m)")
+    p.set_defaults(func=run)

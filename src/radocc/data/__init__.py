@@ -1,0 +1,1 @@
+"""Data: camera rigs, synthetic world, nuScenes/Occ3D loading."""

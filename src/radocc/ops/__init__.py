@@ -1,0 +1,29 @@
+"""Pure tensor operations: grid, rays, samplers, rendering. Imports no model, config or data set."""
+from radocc.ops.density import density_from_labels, density_from_logits, semantics_from_logits
+from radocc.ops.grid import VoxelGrid
+from radocc.ops.rays import (
+    Rays,
+    generate_rays,
+    pixel_to_ray,
+    ray_aabb_intersect,
+    rays_from_pixels,
+    sample_pixels,
+)
+from radocc.ops.render import (
+    RenderOutput,
+    VolumeRenderer,
+    make_samples,
+    packed_to_padded,
+    render_samples,
+    render_volume,
+    render_weight_from_density,
+)
+from radocc.ops.samplers import RaySamples, sample_uniform, traverse_voxels
+
+__all__ = [
+    "VoxelGrid", "Rays", "generate_rays", "pixel_to_ray", "ray_aabb_intersect", "rays_from_pixels",
+    "sample_pixels", "RaySamples", "sample_uniform", "traverse_voxels", "RenderOutput",
+    "VolumeRenderer", "make_samples", "packed_to_padded", "render_samples", "render_volume",
+    "render_weight_from_density", "density_from_labels", "density_from_logits",
+    "semantics_from_logits",
+]

@@ -1,0 +1,113 @@
+import math
+
+import pytest
+import torch
+
+from radocc.data.cameras import camera_to_ego, nuscenes_rig
+from radocc.ops import VoxelGrid, generate_rays, ray_aabb_intersect, rays_from_pixels, sample_pixels
+
+
+def _project(points_ego, K, cam2ego):
+    """ego points (P, 3) -> original-image pixels (P, 2) and camera depth (P,)."""
+    ego2cam = torch.linalg.inv(cam2ego)
+    pc = points_ego @ ego2cam[:3, :3].T + ego2cam[:3, 3]
+    uv = pc @ K.T
+    return uv[:, :2] / uv[:, 2:], pc[:, 2]
+
+
+def _img_aug(scale, rot_deg, flip, crop, width):
+    """BEVDet-style augmentation as one 3x3 matrix: resize, crop, flip, rotate about the centre."""
+    A = torch.diag(torch.tensor([scale, scale, 1.0], dtype=torch.float64))
+    A[0, 2], A[1, 2] = -crop[0], -crop[1]
+    if flip:
+        A = torch.tensor([[-1.0, 0, width], [0, 1, 0], [0, 0, 1]], dtype=torch.float64) @ A
+    r = math.radians(rot_deg)
+    c = torch.tensor([width / 2, 100.0])
+    R = torch.tensor([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]], dtype=torch.float64)
+    T1 = torch.eye(3, dtype=torch.float64)
+    T1[:2, 2] = -c
+    T2 = torch.eye(3, dtype=torch.float64)
+    T2[:2, 2] = c
+    return (T2 @ R @ T1 @ A).float()
+
+
+def test_pixel_centre_ray_of_the_principal_point_is_the_optical_axis():
+    K, T = nuscenes_rig(384, 704)
+    o, d = generate_rays(K[None], T[None], 384, 704)
+    # the principal point (352, 192) is a pixel corner; the mean of the 4 centres around it is the axis
+    axis = d[0, :, 191:193, 351:353].mean(dim=(1, 2))
+    axis = torch.nn.functional.normalize(axis, dim=-1)
+    assert torch.allclose(axis, T[:, :3, 2], atol=1e-6)
+    assert torch.allclose(o[0, :, 0, 0], T[:, :3, 3])
+    assert torch.allclose(d.norm(dim=-1), torch.ones(()), atol=1e-6)
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_ray_through_augmented_pixel_passes_through_the_point(flip):
+    torch.manual_seed(0)
+    K, T = nuscenes_rig(384, 704)
+    K, T = K[1], T[1]  # CAM_FRONT_RIGHT
+    A = _img_aug(1.07, 4.0, flip, (10.0, 30.0), 704)
+    # points in front of the camera
+    pc = torch.stack([torch.rand(50) * 8 - 4, torch.rand(50) * 4 - 2, torch.rand(50) * 30 + 2], dim=1)
+    pts = pc @ T[:3, :3].T + T[:3, 3]
+    uv, z = _project(pts, K, T)
+    uv_aug = (torch.cat([uv, torch.ones(50, 1)], 1) @ A.T)[:, :2]
+    bda = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))  # flip x
+    rays = rays_from_pixels(torch.zeros(50, dtype=torch.long), torch.zeros(50, dtype=torch.long), uv_aug,
+                            K[None, None], T[None, None], A[None, None], bda[None])
+    target = pts @ bda[:3, :3].T
+    t = ((target - rays.origins) * rays.directions).sum(-1)
+    closest = rays.origins + t[:, None] * rays.directions
+    assert (closest - target).norm(dim=-1).max() < 1e-3
+    assert torch.allclose(t, (pts - T[:3, 3]).norm(dim=-1), atol=1e-3)
+
+
+def test_sample_pixels_count_distinct_and_mask():
+    g = torch.Generator().manual_seed(0)
+    b, v, pix = sample_pixels(1000, 2, 6, 20, 30, generator=g)
+    assert b.shape == (1000,) and pix.shape == (1000, 2)
+    key = ((b * 6 + v) * 20 + (pix[:, 1] - 0.5).long()) * 30 + (pix[:, 0] - 0.5).long()
+    assert key.unique().numel() == 1000
+    assert (pix - 0.5 == (pix - 0.5).round()).all()
+    assert set(b.tolist()) == {0, 1} and set(v.tolist()) == set(range(6))
+    mask = torch.zeros(2, 6, 20, 30, dtype=torch.bool)
+    mask[1, 3, 5:8, 10:12] = True
+    b, v, pix = sample_pixels(100, 2, 6, 20, 30, mask=mask, generator=g)
+    assert len(b) == 6  # fewer allowed pixels than asked: all of them
+    assert (b == 1).all() and (v == 3).all()
+    assert mask[b, v, (pix[:, 1] - 0.5).long(), (pix[:, 0] - 0.5).long()].all()
+    with pytest.raises(ValueError, match="mask must be"):
+        sample_pixels(10, 2, 6, 20, 30, mask=mask[0])
+
+
+def test_ray_aabb_intersect():
+    grid = VoxelGrid.from_shape((10, 10, 10), (0, 0, 0), 1.0)
+    o = torch.tensor([[-1.0, 5, 5], [5, 5, 5], [5, 5, 5], [-1, -1, 5], [5, 5, 5]])
+    d = torch.nn.functional.normalize(torch.tensor([[1.0, 0, 0], [0, 0, 1], [1, 1, 0], [-1, 0, 0], [0, -1, 0]]), dim=-1)
+    t0, t1, hit = ray_aabb_intersect(o, d, grid)
+    assert hit.tolist() == [True, True, True, False, True]
+    assert torch.allclose(t0[:3], torch.tensor([1.0, 0, 0]))
+    assert torch.allclose(t1[:3], torch.tensor([11.0, 5, 5 * math.sqrt(2)]))
+
+
+def test_singular_or_misshapen_camera_is_refused():
+    K, T = nuscenes_rig(384, 704)
+    bad = K.clone()
+    bad[0, 2, 2] = 0.0
+    bad[0, 0, 0] = 0.0
+    with pytest.raises(ValueError, match="K is singular"):
+        generate_rays(bad[None], T[None], 4, 4)
+    with pytest.raises(ValueError, match="cam2ego must be"):
+        generate_rays(K[None], T[None, :, :3], 4, 4)
+    nan = K.clone()
+    nan[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        generate_rays(nan[None], T[None], 4, 4)
+
+
+def test_camera_to_ego_is_a_rotation():
+    m = camera_to_ego((1.0, 2.0, 1.5), 37.0, 5.0)
+    r = m[:3, :3]
+    assert torch.allclose(r @ r.T, torch.eye(3), atol=1e-6)
+    assert torch.isclose(torch.linalg.det(r), torch.tensor(1.0))
