@@ -12,8 +12,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--version", action="version", version=f"radocc {__version__}")
     sub = parser.add_subparsers(dest="command")
     from radocc.commands import render as render_cmd
+    from radocc.commands import segments as segments_cmd
 
     render_cmd.add_parser(sub)
+    segments_cmd.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

@@ -236,9 +236,11 @@ def accumulate_along_rays(weights: Tensor, values: Tensor, samples: RaySamples) 
 
 def sample_density(density: Tensor, samples: RaySamples) -> Tensor:
     """Density at each sample: (B, X, Y, Z) -> (S,)."""
+    coef = samples.coef.to(density.dtype)
+    if samples.lookup == "voxel":  # K = 1: the flat volume is the table
+        return torch.index_select(density.reshape(-1), 0, samples.index) * coef[:, 0]
     table = lookup_table(density[:, None], samples.lookup)[..., 0]  # (N, K)
-    rows = torch.index_select(table, 0, samples.index)
-    return (rows * samples.coef.to(density.dtype)).sum(dim=-1)
+    return (torch.index_select(table, 0, samples.index) * coef).sum(dim=-1)
 
 
 def _interval_expectation(tau: Tensor) -> Tensor:

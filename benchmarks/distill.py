@@ -1,0 +1,127 @@
+"""Cost of one RenderedDistillation call against one student training step (demo-like config).
+
+One call = sample rays, render teacher (no_grad) and student on the same samples, RDC + SAD + KL,
+then backward to the student's logits. The student step = forward + backward of a camera-only
+occupancy model on one sample. Until the project's student exists (issue [models]), the step is a
+stand-in of the size the issue names: torchvision ResNet-18 trunk on 6 x 64 x 176 images, an
+LSS-style lift (depth bins x context, scatter-add into a 100 x 100 x 8 grid), 3 Conv3d and a
+linear head to 18 classes, cross-entropy. Same process; the ratio is distill / step.
+
+    python benchmarks/distill.py [--rays 4096 16384 67584] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torchvision
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from radocc.data.cameras import nuscenes_rig  # noqa: E402
+from radocc.distill import RenderedDistillation  # noqa: E402
+from radocc.ops import VoxelGrid, generate_rays  # noqa: E402
+
+GRID = VoxelGrid((-20.0, -20.0, -1.0), (20.0, 20.0, 2.2), (0.4, 0.4, 0.4))  # 100 x 100 x 8
+H, W = 64, 176
+
+
+class StandInStudent(nn.Module):
+    """ResNet-18 trunk + LSS lift + 3 Conv3d + head; indices of the lift precomputed once."""
+
+    def __init__(self, K, cam2ego, channels=32, depth_bins=torch.arange(1.0, 45.0, 0.5)):
+        super().__init__()
+        r = torchvision.models.resnet18(weights=None)
+        self.trunk = nn.Sequential(r.conv1, r.bn1, r.relu, r.maxpool, r.layer1, r.layer2, r.layer3)  # stride 16
+        self.depth_bins = depth_bins
+        self.head2d = nn.Conv2d(256, len(depth_bins) + channels, 1)
+        self.c = channels
+        fh, fw = H // 16, W // 16
+        # rays through feature-pixel centres, points at every depth bin, voxel index of each
+        scale = torch.diag(torch.tensor([fw / W, fh / H, 1.0]))
+        o, d = generate_rays((scale @ K)[None], cam2ego[None], fh, fw)
+        pts = o[0, ..., None, :] + d[0, ..., None, :] * depth_bins[:, None]  # (N, fh, fw, D, 3)
+        idx, inside = GRID.voxel_index(pts.reshape(-1, 3))
+        self.register_buffer("flat", GRID.flat_index(idx))
+        self.register_buffer("inside", inside)
+        self.convs = nn.Sequential(*[nn.Sequential(nn.Conv3d(channels, channels, 3, padding=1), nn.BatchNorm3d(channels),
+                                                   nn.ReLU()) for _ in range(3)])
+        self.cls = nn.Conv3d(channels, 18, 1)
+
+    def forward(self, images):
+        n = images.shape[0]
+        f = self.head2d(self.trunk(images))  # (N, D + C, fh, fw)
+        depth = f[:, : len(self.depth_bins)].softmax(1)
+        ctx = f[:, len(self.depth_bins):]
+        lifted = (depth[:, None] * ctx[:, :, None]).permute(1, 0, 3, 4, 2).reshape(self.c, -1)  # (C, N*fh*fw*D)
+        vol = lifted.new_zeros(self.c, GRID.num_voxels).index_add_(1, self.flat[self.inside], lifted[:, self.inside])
+        vol = vol.view(1, self.c, *GRID.shape)
+        return self.cls(self.convs(vol))
+
+
+def timed(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rays", type=int, nargs="+", default=[4096, 16384, 6 * H * W])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    K, T = nuscenes_rig(H, W)
+    student = StandInStudent(K, T)
+    opt = torch.optim.AdamW(student.parameters(), lr=1e-4)
+    images = torch.randn(6, 3, H, W)
+    target = torch.randint(0, 18, (1, *GRID.shape))
+    teacher_logits = torch.randn(1, 18, *GRID.shape) * 2
+    seg = (torch.arange(H)[:, None] // 8 * 32 + torch.arange(W)[None] // 8).expand(1, 6, H, W).contiguous()
+
+    def student_step():
+        opt.zero_grad()
+        F.cross_entropy(student(images), target).backward()
+        opt.step()
+
+    def distill_call(rd):
+        logits = student(images).detach().requires_grad_()  # time the distillation part only
+        losses = rd(teacher_logits, logits, K[None], T[None], (H, W), segments=seg)
+        sum(losses.values()).backward()
+
+    student_step()
+    t_step = timed(student_step, args.repeats)
+    print(f"demo-like config: grid {GRID.shape}, 6 x {H} x {W} images, {torch.get_num_threads()} threads")
+    print(f"stand-in student training step (fwd+bwd+AdamW): {t_step:.3f} s")
+    rows = []
+    print(f"  {'rays':>7s} {'distill s':>10s} {'ratio to step':>14s}")
+    for n in args.rays:
+        rd = RenderedDistillation(GRID, num_rays=n)
+        t_fwd = timed(lambda: student(images), args.repeats)
+        distill_call(rd)
+        t_total = timed(lambda: distill_call(rd), args.repeats) - t_fwd  # remove the student forward it re-runs
+        rows.append({"rays": n, "distill_seconds": t_total, "ratio_to_student_step": t_total / t_step})
+        print(f"  {n:7d} {t_total:10.3f} {t_total / t_step:13.1%}")
+    doc = {"benchmark": "distill", "grid": GRID.shape, "image": [H, W], "student_step_seconds": t_step,
+           "student": "stand-in (ResNet-18 trunk + LSS lift + 3 Conv3d)", "results": rows}
+    print("\nJSON " + json.dumps(doc))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(doc, indent=2))
+
+
+if __name__ == "__main__":
+    main()

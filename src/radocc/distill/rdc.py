@@ -1,0 +1,100 @@
+"""Rendered depth consistency (paper Eq. 4-5; DESIGN.md "Distillation losses").
+
+The ray termination distribution of a ray with N samples is R = (w_1, ..., w_N, T_{N+1}): the
+escaped mass is the last bin, so R sums to 1. L_rdc = mean over rays of KL(R_teacher || R_student).
+Teacher and student must be rendered on the same samples (same rays, same sampler), which
+:class:`radocc.distill.RenderedDistillation` guarantees.
+
+A student bin can be exactly 0 (a fully opaque sample earlier on the ray) where the teacher's is not;
+KL would be infinite there. Both distributions are therefore mixed with the uniform one with weight
+``smoothing`` (R <- (1 - s) R + s / (N + 1)), which keeps the loss finite and its gradient non-zero,
+and keeps it exactly 0 when teacher and student agree; with the default 1e-6 it changes no value
+measurably where the bins are not tiny.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["rdc_loss", "RDCLoss", "RDC_VARIANTS"]
+
+RDC_VARIANTS = ("kl", "authors_softmax")
+
+
+def _segment_sum(values: Tensor, ray_indices: Tensor, num_rays: int) -> Tensor:
+    return values.new_zeros(num_rays).index_add(0, ray_indices, values)
+
+
+def rdc_loss(
+    weights_teacher: Tensor,
+    escaped_teacher: Tensor,
+    weights_student: Tensor,
+    escaped_student: Tensor,
+    ray_indices: Tensor,
+    num_rays: int | None = None,
+    variant: str = "kl",
+    temperature: float = 1.0,
+    smoothing: float = 1e-6,
+) -> Tensor:
+    """KL(teacher || student) between ray termination distributions, averaged over rays.
+
+    Args:
+        weights_teacher, weights_student: (S,) per-sample weights w_i on the same packed samples.
+        escaped_teacher, escaped_student: (R,) escaped mass T_{N+1} of each ray.
+        ray_indices: (S,) int64 ray of each sample (non-decreasing).
+        num_rays: R (defaults to ``escaped_teacher.shape[0]``).
+        variant: ``"kl"`` (the paper's definition, with the escaped-mass bin) or
+            ``"authors_softmax"``: softmax of the raw weights / ``temperature`` over each ray's
+            samples, no escaped mass, as the authors' public code does.
+        temperature: only for ``"authors_softmax"``.
+        smoothing: uniform mixing weight of both distributions (see module docstring).
+    Returns:
+        () scalar, the mean over rays that have at least one sample (0 if none has).
+    """
+    if variant not in RDC_VARIANTS:
+        raise ValueError(f"rdc variant must be one of {RDC_VARIANTS}, got {variant!r}")
+    r = escaped_teacher.shape[0] if num_rays is None else num_rays
+    if weights_teacher.shape != weights_student.shape or weights_teacher.dim() != 1:
+        raise ValueError(
+            f"teacher and student weights must be (S,) on the same samples, got "
+            f"{tuple(weights_teacher.shape)} and {tuple(weights_student.shape)}"
+        )
+    wt, ws = weights_teacher.float().detach(), weights_student.float()
+    counts = torch.bincount(ray_indices, minlength=r)
+    has = counts > 0
+    n_valid = has.sum()
+    if n_valid == 0:
+        return ws.sum() * 0.0
+    if variant == "kl":
+        et, es = escaped_teacher.float().detach(), escaped_student.float()
+        bins = (counts + 1).to(ws.dtype)
+        u = smoothing / bins
+        u_s = u[ray_indices]
+        p, p_esc = (1 - smoothing) * wt + u_s, (1 - smoothing) * et + u
+        q, q_esc = (1 - smoothing) * ws + u_s, (1 - smoothing) * es + u
+        per_sample = torch.xlogy(p, p) - torch.xlogy(p, q)
+        kl = _segment_sum(per_sample, ray_indices, r) + torch.xlogy(p_esc, p_esc) - torch.xlogy(p_esc, q_esc)
+    else:
+        zt, zs = wt / temperature, ws / temperature
+        # softmax within each ray: the weights are in [0, 1], so exp cannot overflow
+        et_, es_ = torch.exp(zt), torch.exp(zs)
+        log_nt = torch.log(_segment_sum(et_, ray_indices, r).clamp(min=1e-30))
+        log_ns = torch.log(_segment_sum(es_, ray_indices, r).clamp(min=1e-30))
+        log_p = zt - log_nt[ray_indices]
+        log_q = zs - log_ns[ray_indices]
+        kl = _segment_sum(torch.exp(log_p) * (log_p - log_q), ray_indices, r)
+    return (kl * has).sum() / n_valid
+
+
+class RDCLoss(nn.Module):
+    """Module wrapper of :func:`rdc_loss`."""
+
+    def __init__(self, variant: str = "kl", temperature: float = 1.0, smoothing: float = 1e-6) -> None:
+        super().__init__()
+        if variant not in RDC_VARIANTS:
+            raise ValueError(f"rdc variant must be one of {RDC_VARIANTS}, got {variant!r}")
+        self.variant, self.temperature, self.smoothing = variant, temperature, smoothing
+
+    def forward(self, weights_teacher, escaped_teacher, weights_student, escaped_student, ray_indices):
+        return rdc_loss(weights_teacher, escaped_teacher, weights_student, escaped_student, ray_indices,
+                        variant=self.variant, temperature=self.temperature, smoothing=self.smoothing)

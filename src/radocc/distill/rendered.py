@@ -1,0 +1,161 @@
+"""One module a training step calls: sample rays once, render teacher and student, return losses."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from radocc.distill.baselines import silog_loss
+from radocc.distill.rdc import RDC_VARIANTS, rdc_loss
+from radocc.distill.rsc import sad_loss, semantic_kl_loss
+from radocc.ops import (
+    RenderOutput,
+    VoxelGrid,
+    density_from_logits,
+    make_samples,
+    rays_from_pixels,
+    render_samples,
+    sample_pixels,
+    semantics_from_logits,
+)
+from radocc.ops.density import DENSITY_MODES
+from radocc.ops.rays import Rays
+
+__all__ = ["RenderedDistillation", "DistillRenders"]
+
+
+@dataclass
+class DistillRenders:
+    """What the last call rendered (for figures): the rays, both renders, the rays' segment ids."""
+
+    rays: Rays
+    teacher: RenderOutput
+    student: RenderOutput
+    segment_ids: Tensor | None
+
+
+class RenderedDistillation(nn.Module):
+    """Rendering-assisted distillation (RDC + RSC) between a frozen teacher and a student.
+
+    Call it with both models' occupancy logits (B, C+1, X, Y, Z) and the batch's cameras. It draws
+    ``num_rays`` pixels across all views of the batch, renders both volumes on the same samples
+    (the teacher under ``no_grad``), and returns a dict of named, weighted losses.
+
+    Args:
+        grid: the voxel grid of the logits.
+        num_rays: rays drawn per call across the whole batch (paper: 80,000).
+        sampler, step_size, early_stop_eps: renderer settings (see :func:`radocc.ops.render_volume`).
+        density_mode: how logits become density (``"prob"`` or ``"softplus"``).
+        lambda_rdc, lambda_sad, lambda_kl: loss weights (paper supp. Table 2 best: 100, 10, 10);
+            a weight of 0 switches that loss off.
+        lambda_silog: weight of RDC(-), SILog on rendered depth (off by default).
+        rdc_variant, rdc_temperature: see :func:`radocc.distill.rdc_loss`.
+        free_index: channel of the free class.
+    """
+
+    def __init__(
+        self,
+        grid: VoxelGrid,
+        num_rays: int = 80_000,
+        sampler: str = "voxel",
+        step_size: float = 0.2,
+        density_mode: str = "prob",
+        lambda_rdc: float = 100.0,
+        lambda_sad: float = 10.0,
+        lambda_kl: float = 10.0,
+        lambda_silog: float = 0.0,
+        rdc_variant: str = "kl",
+        rdc_temperature: float = 1.0,
+        early_stop_eps: float = 1e-4,
+        free_index: int = -1,
+        keep_renders: bool = False,
+    ) -> None:
+        super().__init__()
+        if density_mode not in DENSITY_MODES:
+            raise ValueError(f"density_mode must be one of {DENSITY_MODES}, got {density_mode!r}")
+        if rdc_variant not in RDC_VARIANTS:
+            raise ValueError(f"rdc_variant must be one of {RDC_VARIANTS}, got {rdc_variant!r}")
+        if num_rays <= 0:
+            raise ValueError(f"num_rays must be positive, got {num_rays}")
+        for name, value in (("lambda_rdc", lambda_rdc), ("lambda_sad", lambda_sad), ("lambda_kl", lambda_kl),
+                            ("lambda_silog", lambda_silog)):
+            if not (value >= 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+        self.grid, self.num_rays, self.sampler, self.step_size = grid, num_rays, sampler, step_size
+        self.density_mode, self.free_index, self.early_stop_eps = density_mode, free_index, early_stop_eps
+        self.lambda_rdc, self.lambda_sad, self.lambda_kl, self.lambda_silog = lambda_rdc, lambda_sad, lambda_kl, lambda_silog
+        self.rdc_variant, self.rdc_temperature = rdc_variant, rdc_temperature
+        self.keep_renders = keep_renders
+        self.last: DistillRenders | None = None
+
+    def _render(self, logits: Tensor, samples) -> RenderOutput:
+        density = density_from_logits(logits, self.density_mode, self.free_index, self.grid.voxel_size[0])
+        need_sem = self.lambda_sad > 0 or self.lambda_kl > 0
+        semantics = semantics_from_logits(logits, self.free_index) if need_sem else None
+        return render_samples(density, semantics, samples, self.early_stop_eps)
+
+    def forward(
+        self,
+        teacher_logits: Tensor,
+        student_logits: Tensor,
+        K: Tensor,
+        cam2ego: Tensor,
+        image_size: tuple[int, int],
+        img_aug: Tensor | None = None,
+        bda: Tensor | None = None,
+        segments: Tensor | None = None,
+        pixel_mask: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Tensor]:
+        """Weighted distillation losses.
+
+        Args:
+            teacher_logits, student_logits: (B, C+1, X, Y, Z) on ``grid``.
+            K: (B, N, 3, 3); cam2ego: (B, N, 4, 4); image_size: (H, W) of the (augmented) images.
+            img_aug: (B, N, 3, 3) or None; bda: (B, 4, 4) or None.
+            segments: (B, N, H, W) int segment map per view (-1 = none), needed by SAD.
+            pixel_mask: (B, N, H, W) bool, pixels rays may be drawn from.
+            generator: for the ray draw.
+        Returns:
+            dict with ``loss_rdc``, ``loss_sad``, ``loss_kl``, ``loss_silog`` for each loss whose
+            weight is > 0, already multiplied by its weight.
+        """
+        if teacher_logits.shape != student_logits.shape:
+            raise ValueError(
+                f"teacher and student logits must match, got {tuple(teacher_logits.shape)} and "
+                f"{tuple(student_logits.shape)}"
+            )
+        if student_logits.dim() != 5 or tuple(student_logits.shape[2:]) != self.grid.shape:
+            raise ValueError(f"logits must be (B, C+1, {', '.join(map(str, self.grid.shape))}), got {tuple(student_logits.shape)}")
+        b, n = K.shape[:2]
+        h, w = image_size
+        if segments is not None and tuple(segments.shape) != (b, n, h, w):
+            raise ValueError(f"segments must be (B, N, H, W) = {(b, n, h, w)}, got {tuple(segments.shape)}")
+        if self.lambda_sad > 0 and segments is None:
+            raise ValueError("SAD needs segments (B, N, H, W); pass segments= or set lambda_sad=0")
+        bi, vi, pix = sample_pixels(self.num_rays, b, n, h, w, mask=pixel_mask, generator=generator, device=K.device)
+        rays = rays_from_pixels(bi, vi, pix, K, cam2ego, img_aug, bda)
+        samples = make_samples(rays, self.grid, self.sampler, self.step_size)
+        with torch.no_grad():
+            teacher = self._render(teacher_logits.detach(), samples)
+        student = self._render(student_logits, samples)
+        losses: dict[str, Tensor] = {}
+        if self.lambda_rdc > 0:
+            losses["loss_rdc"] = self.lambda_rdc * rdc_loss(
+                teacher.weights, teacher.escaped, student.weights, student.escaped, samples.ray_indices,
+                len(rays), self.rdc_variant, self.rdc_temperature,
+            )
+        seg_ids = None
+        if segments is not None:
+            px = pix.long()
+            seg_ids = segments[bi, vi, px[:, 1], px[:, 0]].long()
+        if self.lambda_sad > 0:
+            losses["loss_sad"] = self.lambda_sad * sad_loss(teacher.semantics, student.semantics, seg_ids, bi * n + vi)
+        if self.lambda_kl > 0:
+            losses["loss_kl"] = self.lambda_kl * semantic_kl_loss(teacher.semantics, student.semantics)
+        if self.lambda_silog > 0:
+            losses["loss_silog"] = self.lambda_silog * silog_loss(teacher.depth, student.depth, teacher.escaped < 0.5)
+        self.last = DistillRenders(rays, teacher, student, seg_ids) if self.keep_renders else None
+        return losses

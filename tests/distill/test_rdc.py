@@ -1,0 +1,78 @@
+import math
+
+import pytest
+import torch
+
+from radocc.distill import RDCLoss, rdc_loss
+
+RAY = torch.tensor([0, 0, 0, 1, 1, 1])
+
+
+def _pair():
+    wt = torch.tensor([0.1, 0.6, 0.2, 0.0, 0.5, 0.3])
+    et = torch.tensor([0.1, 0.2])
+    ws = torch.tensor([0.3, 0.3, 0.2, 0.2, 0.2, 0.2])
+    es = torch.tensor([0.2, 0.4])
+    return wt, et, ws, es
+
+
+def _kl(p, q):
+    return sum(pi * math.log(pi / qi) for pi, qi in zip(p, q) if pi > 0)
+
+
+def test_hand_computed_two_rays_three_samples():
+    wt, et, ws, es = _pair()
+    expected = 0.5 * (
+        _kl([0.1, 0.6, 0.2, 0.1], [0.3, 0.3, 0.2, 0.2]) + _kl([0.0, 0.5, 0.3, 0.2], [0.2, 0.2, 0.2, 0.4])
+    )
+    got = rdc_loss(wt, et, ws, es, RAY, smoothing=0.0)
+    assert got.item() == pytest.approx(expected, rel=1e-6)
+    # the default smoothing (1e-6) changes nothing measurable here
+    assert rdc_loss(wt, et, ws, es, RAY).item() == pytest.approx(expected, rel=1e-4)
+
+
+def test_zero_iff_equal_and_direction_is_teacher_to_student():
+    wt, et, ws, es = _pair()
+    assert rdc_loss(wt, et, wt, et, RAY).item() == pytest.approx(0.0, abs=1e-9)
+    forward = rdc_loss(wt, et, ws, es, RAY, smoothing=0.0)
+    backward = rdc_loss(ws, es, wt, et, RAY, smoothing=0.0)
+    assert forward > 0 and backward > 0
+    expected_forward = 0.5 * (_kl([0.1, 0.6, 0.2, 0.1], [0.3, 0.3, 0.2, 0.2]) + _kl([0.0, 0.5, 0.3, 0.2], [0.2, 0.2, 0.2, 0.4]))
+    assert forward.item() == pytest.approx(expected_forward, rel=1e-6)
+    assert abs(forward.item() - backward.item()) > 1e-3
+
+
+def test_gradient_reaches_the_student_only():
+    wt, et, ws, es = (t.clone().requires_grad_() for t in _pair())
+    rdc_loss(wt, et, ws, es, RAY).backward()
+    assert wt.grad is None and et.grad is None
+    assert ws.grad is not None and ws.grad.abs().sum() > 0 and es.grad.abs().sum() > 0
+
+
+def test_authors_softmax_variant():
+    wt, et, ws, es = _pair()
+    T = 0.5
+    expected = 0.0
+    for r in range(2):
+        p = torch.softmax(wt[RAY == r] / T, 0)
+        q = torch.softmax(ws[RAY == r] / T, 0)
+        expected += (p * (p / q).log()).sum().item() / 2
+    got = RDCLoss("authors_softmax", temperature=T)(wt, et, ws, es, RAY)
+    assert got.item() == pytest.approx(expected, rel=1e-5)
+    with pytest.raises(ValueError, match="rdc variant"):
+        rdc_loss(wt, et, ws, es, RAY, variant="l2")
+
+
+def test_finite_with_zero_weights_free_volumes_and_fp16():
+    wt, et, ws, es = _pair()
+    zero_student = torch.zeros_like(ws).requires_grad_()
+    loss = rdc_loss(wt, et, zero_student, torch.ones_like(es), RAY)
+    loss.backward()
+    assert torch.isfinite(loss) and loss > 0 and torch.isfinite(zero_student.grad).all()
+    # all-free volumes: every weight 0, everything escapes -> 0, not NaN
+    free = rdc_loss(torch.zeros(6), torch.ones(2), torch.zeros(6), torch.ones(2), RAY)
+    assert free.item() == 0.0
+    half = rdc_loss(wt.half(), et.half(), ws.half(), es.half(), RAY)
+    assert torch.isfinite(half) and half.dtype == torch.float32
+    # rays without samples do not count; no samples at all gives 0
+    assert rdc_loss(torch.zeros(0), torch.ones(3), torch.zeros(0), torch.ones(3), torch.zeros(0, dtype=torch.long)).item() == 0.0

@@ -1,0 +1,80 @@
+import pytest
+import torch
+
+from radocc.data.cameras import nuscenes_rig
+from radocc.distill import RenderedDistillation
+from radocc.ops import VoxelGrid
+
+GRID = VoxelGrid((-10.0, -10.0, -1.0), (10.0, 10.0, 3.0), (0.5, 0.5, 0.5))
+H, W = 24, 44
+
+
+def _batch(b=2):
+    K, T = nuscenes_rig(H, W)
+    K, T = K[None].repeat(b, 1, 1, 1), T[None].repeat(b, 1, 1, 1)
+    seg = (torch.arange(H)[:, None] // 6 * 8 + torch.arange(W)[None, :] // 6).expand(b, 6, H, W).clone()
+    seg[:, :, :3] = -1
+    return K, T, seg
+
+
+def _logits(seed, b=2):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(b, 18, *GRID.shape, generator=g) * 2
+
+
+def test_named_weighted_losses_zero_for_equal_models_and_positive_otherwise():
+    K, T, seg = _batch()
+    rd = RenderedDistillation(GRID, num_rays=2000)
+    t = _logits(0)
+    same = rd(t, t.clone(), K, T, (H, W), segments=seg, generator=torch.Generator().manual_seed(0))
+    assert set(same) == {"loss_rdc", "loss_sad", "loss_kl"}
+    assert all(v.item() == pytest.approx(0.0, abs=1e-6) for v in same.values())
+    s = _logits(1)
+    diff = rd(t, s, K, T, (H, W), segments=seg, generator=torch.Generator().manual_seed(0))
+    assert all(v.item() > 1e-4 for v in diff.values())
+    # weights are applied: halving lambda_rdc halves loss_rdc on the same rays
+    rd2 = RenderedDistillation(GRID, num_rays=2000, lambda_rdc=50.0)
+    half = rd2(t, s, K, T, (H, W), segments=seg, generator=torch.Generator().manual_seed(0))
+    assert half["loss_rdc"].item() == pytest.approx(diff["loss_rdc"].item() / 2, rel=1e-5)
+
+
+def test_no_gradient_reaches_the_teacher():
+    K, T, seg = _batch()
+    t = _logits(0).requires_grad_()
+    s = _logits(1).requires_grad_()
+    rd = RenderedDistillation(GRID, num_rays=1500, lambda_silog=1.0)
+    losses = rd(t, s, K, T, (H, W), segments=seg)
+    sum(losses.values()).backward()
+    assert t.grad is None
+    assert s.grad is not None and s.grad.abs().sum() > 0 and torch.isfinite(s.grad).all()
+
+
+def test_switches_fp16_and_errors():
+    K, T, seg = _batch(1)
+    t, s = _logits(0, 1), _logits(1, 1)
+    only_rdc = RenderedDistillation(GRID, num_rays=500, lambda_sad=0, lambda_kl=0)
+    assert set(only_rdc(t, s, K, T, (H, W))) == {"loss_rdc"}
+    half = RenderedDistillation(GRID, num_rays=500)(t.half().float(), s.half().float(), K, T, (H, W), segments=seg)
+    assert all(torch.isfinite(v) for v in half.values())
+    free = torch.full_like(t, -10.0)
+    free[:, 17] = 10.0  # all-free volumes
+    out = RenderedDistillation(GRID, num_rays=500)(free, free.clone(), K, T, (H, W), segments=seg)
+    assert all(torch.isfinite(v) and v.item() == pytest.approx(0.0, abs=1e-6) for v in out.values())
+    with pytest.raises(ValueError, match="SAD needs segments"):
+        RenderedDistillation(GRID, num_rays=10)(t, s, K, T, (H, W))
+    with pytest.raises(ValueError, match="segments must be"):
+        RenderedDistillation(GRID, num_rays=10)(t, s, K, T, (H, W), segments=seg[..., :-1])
+    with pytest.raises(ValueError, match="must match"):
+        RenderedDistillation(GRID, num_rays=10)(t, s[:, :17], K, T, (H, W), segments=seg)
+    with pytest.raises(ValueError, match="lambda_rdc"):
+        RenderedDistillation(GRID, lambda_rdc=float("nan"))
+
+
+def test_rays_restricted_to_a_pixel_mask_and_kept_renders():
+    K, T, seg = _batch(1)
+    mask = torch.zeros(1, 6, H, W, dtype=torch.bool)
+    mask[0, 2, 10:14, 20:30] = True
+    rd = RenderedDistillation(GRID, num_rays=1000, keep_renders=True)
+    rd(_logits(0, 1), _logits(1, 1), K, T, (H, W), segments=seg, pixel_mask=mask)
+    assert len(rd.last.rays) == 40 and (rd.last.rays.view == 2).all()
+    assert rd.last.teacher.weights.shape == rd.last.student.weights.shape
