@@ -13,9 +13,11 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command")
     from radocc.commands import render as render_cmd
     from radocc.commands import segments as segments_cmd
+    from radocc.commands import synth as synth_cmd
 
     render_cmd.add_parser(sub)
     segments_cmd.add_parser(sub)
+    synth_cmd.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

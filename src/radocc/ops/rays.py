@@ -223,12 +223,13 @@ def rays_from_pixels(
 
 
 def ray_aabb_intersect(
-    origins: Tensor, directions: Tensor, grid: VoxelGrid, near: float = 0.0, far: float = float("inf")
+    origins: Tensor, directions: Tensor, grid: VoxelGrid, near: float = 0.0, far: float | Tensor = float("inf")
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Clip rays to the grid box (slab method).
 
     Args:
         origins, directions: (R, 3).
+        near: distance limit; far: distance limit, a float or an (R,) tensor (one per ray).
     Returns:
         t_near, t_far: (R,) distances along each ray where it is inside the box, within
             [near, far]; hit: (R,) bool, whether that interval is non-empty.

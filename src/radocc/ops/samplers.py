@@ -168,7 +168,7 @@ def traverse_voxels(
     rays: Rays,
     grid: VoxelGrid,
     near: float = 0.0,
-    far: float = math.inf,
+    far: float | Tensor = math.inf,
     chunk: int = 16384,
 ) -> RaySamples:
     """Exact traversal: one sample per voxel each ray crosses, in order.
@@ -180,6 +180,7 @@ def traverse_voxels(
 
     Args:
         rays: R rays; grid: the voxel grid; chunk: rays per pass (bounds temporary memory).
+        near, far: distance limits; ``far`` may be an (R,) tensor, one limit per ray.
     Returns:
         RaySamples with voxel lookup (K = 1) and ``exact=True``.
     """
@@ -190,7 +191,8 @@ def traverse_voxels(
     for c0 in range(0, len(rays), chunk):
         o = rays.origins[c0 : c0 + chunk]
         d = rays.directions[c0 : c0 + chunk]
-        t_near, t_far, hit = ray_aabb_intersect(o, d, grid, near, far)
+        far_c = far[c0 : c0 + chunk] if isinstance(far, Tensor) else far
+        t_near, t_far, hit = ray_aabb_intersect(o, d, grid, near, far_c)
         t_far = torch.where(hit, t_far, t_near)
         c_in = (o + t_near[:, None] * d - lo) / vs  # continuous voxel coordinates at entry/exit
         c_out = (o + t_far[:, None] * d - lo) / vs

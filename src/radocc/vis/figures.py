@@ -37,3 +37,44 @@ def camera_grid_figure(
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110, bbox_inches="tight")
     plt.close(fig)
+
+
+def bev_classes(semantics: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) labels -> (X, Y) class of the highest occupied voxel of each column (17 = none)."""
+    occ = semantics != 17
+    top = np.where(occ.any(-1), occ.shape[-1] - 1 - np.argmax(occ[..., ::-1], axis=-1), -1)
+    cls = np.take_along_axis(semantics, np.clip(top, 0, None)[..., None], -1)[..., 0]
+    return np.where(top >= 0, cls, 17)
+
+
+def synth_frame_figure(images: dict, lidar_ego: np.ndarray, lidar_cls: np.ndarray, semantics: np.ndarray,
+                       mask_camera: np.ndarray, extent: tuple, out: Path, title: str = "") -> None:
+    """Six camera images, LiDAR in BEV coloured by class, GT occupancy in BEV (and inside mask_camera)."""
+    order = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]
+    fig = plt.figure(figsize=(15, 7.5))
+    gs = fig.add_gridspec(3, 6, height_ratios=[1, 1, 2.6])
+    for i, cam in enumerate(order):
+        ax = fig.add_subplot(gs[i // 3, (i % 3) * 2 : (i % 3) * 2 + 2])
+        ax.imshow(images[cam])
+        ax.set_title(cam, fontsize=8)
+        ax.axis("off")
+    x0, x1, y0, y1 = extent
+    ax = fig.add_subplot(gs[2, 0:2])
+    keep = (lidar_ego[:, 0] > x0) & (lidar_ego[:, 0] < x1) & (lidar_ego[:, 1] > y0) & (lidar_ego[:, 1] < y1)
+    ax.scatter(-lidar_ego[keep, 1], lidar_ego[keep, 0], s=0.3, c=colorize(lidar_cls[keep]) / 255.0)
+    ax.set_xlim(-y1, -y0)
+    ax.set_ylim(x0, x1)
+    ax.set_aspect("equal")
+    ax.set_title("LIDAR_TOP (BEV, ego frame, x up)", fontsize=8)
+    for j, (name, sem) in enumerate((("GT occupancy (BEV, top voxel)", semantics),
+                                     ("GT inside mask_camera", np.where(mask_camera > 0, semantics, 17)))):
+        ax = fig.add_subplot(gs[2, 2 + 2 * j : 4 + 2 * j])
+        bev = colorize(bev_classes(sem))  # (X, Y, 3), x forward
+        ax.imshow(np.flip(np.transpose(bev, (0, 1, 2)), (0, 1)), extent=(-y1, -y0, x0, x1))
+        ax.set_title(name, fontsize=8)
+        ax.set_aspect("equal")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100, bbox_inches="tight")
+    plt.close(fig)

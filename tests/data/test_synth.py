@@ -1,0 +1,188 @@
+"""Self-checks of the synthetic world on a tiny instance (1 scene x 2 frames, mini preset)."""
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from radocc.classes import FREE
+from radocc.data.synth import PRESETS, VERSION, synthesize
+from radocc.data.synth import nuscenes_schema as ns
+
+RAW_TO_OCC3D = {raw: occ for occ, raw in enumerate(ns.OCC3D_TO_RAW)}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth")
+    summary = synthesize(out, scenes=2, frames=2, seed=3, progress=False)
+    from nuscenes.nuscenes import NuScenes
+
+    return out, summary, NuScenes(version=VERSION, dataroot=str(out), verbose=False)
+
+
+def _quat_to_matrix(q):
+    from pyquaternion import Quaternion
+
+    return Quaternion(q).rotation_matrix
+
+
+def _frames(nusc):
+    """Per keyframe and camera: lidar points (ego), their Occ3D class, camera K, ego->cam, image files."""
+    out = []
+    for sample in nusc.sample:
+        lsd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        pts = np.fromfile(Path(nusc.dataroot) / lsd["filename"], dtype=np.float32).reshape(-1, 5)
+        lab = np.fromfile(Path(nusc.dataroot) / nusc.get("lidarseg", [r["token"] for r in nusc.lidarseg if r["sample_data_token"] == lsd["token"]][0])["filename"], dtype=np.uint8)
+        cs = nusc.get("calibrated_sensor", lsd["calibrated_sensor_token"])
+        p_ego = pts[:, :3] @ _quat_to_matrix(cs["rotation"]).T + np.array(cs["translation"])
+        cls = np.array([RAW_TO_OCC3D[r] for r in lab])
+        out.append((sample, p_ego, cls, pts))
+    return out
+
+
+def _camera(nusc, sample, cam):
+    sd = nusc.get("sample_data", sample["data"][cam])
+    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    c2e = np.eye(4)
+    c2e[:3, :3] = _quat_to_matrix(cs["rotation"])
+    c2e[:3, 3] = cs["translation"]
+    name = Path(sd["filename"]).stem
+    root = Path(nusc.dataroot)
+    inst = np.load(root / "instances" / cam / f"{name}.npy")
+    depth = np.load(root / "depth" / cam / f"{name}.npy").astype(np.float32)
+    return np.array(cs["camera_intrinsic"]), np.linalg.inv(c2e), inst, depth
+
+
+def _project(p_ego, K, e2c, shape):
+    pc = p_ego @ e2c[:3, :3].T + e2c[:3, 3]
+    front = pc[:, 2] > 0.5
+    uv = pc[:, :2] / np.where(front, pc[:, 2], 1)[:, None] * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+    u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    ok = front & (u >= 0) & (u < shape[1]) & (v >= 0) & (v < shape[0])
+    return ok, u, v, pc[:, 2]
+
+
+def test_nuscenes_devkit_loads_and_queries_work(world):
+    out, summary, nusc = world
+    assert len(nusc.scene) == 2 and len(nusc.sample) == 4
+    sample = nusc.sample[0]
+    assert set(sample["data"]) == {"CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "LIDAR_TOP"}
+    path, boxes, K = nusc.get_sample_data(sample["data"]["CAM_FRONT"])
+    assert Path(path).exists() and K.shape == (3, 3) and len(boxes) > 0
+    lidar_path, lidar_boxes, _ = nusc.get_sample_data(sample["data"]["LIDAR_TOP"])
+    assert len(lidar_boxes) == len(sample["anns"]) > 0
+    ann = nusc.get("sample_annotation", sample["anns"][0])
+    assert nusc.get("instance", ann["instance_token"])["nbr_annotations"] >= 1
+    assert nusc.get_box(ann["token"]).wlh.shape == (3,)
+    lidarseg = nusc.get("lidarseg", nusc.lidarseg[0]["token"])
+    n_pts = np.fromfile(Path(out) / nusc.get("sample_data", lidarseg["sample_data_token"])["filename"], dtype=np.float32).size // 5
+    assert np.fromfile(Path(out) / lidarseg["filename"], dtype=np.uint8).size == n_pts
+    assert json.loads((Path(out) / "splits.json").read_text()) == {"train": ["scene-0000"], "val": ["scene-0001"]}
+    # every Occ3D thing class that appears has boxes with a nuScenes category
+    cats = {nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
+    assert cats <= set(ns.NUSCENES_CATEGORIES)
+
+
+def test_lidar_points_land_on_pixels_and_voxels_of_their_own_class(world):
+    out, summary, nusc = world
+    grid = PRESETS["mini"].grid
+    same_pixel, n_pixel, same_voxel, n_voxel, depth_ok, n_depth = 0, 0, 0, 0, 0, 0
+    for sample, p_ego, cls, _ in _frames(nusc):
+        scene = nusc.get("scene", sample["scene_token"])["name"]
+        with np.load(Path(out) / "gts" / scene / sample["token"] / "labels.npz") as gt:
+            sem = gt["semantics"]
+        idx, inside = grid.voxel_index(torch.from_numpy(p_ego).float())
+        idx, inside = idx.numpy(), inside.numpy()
+        same_voxel += (sem[idx[inside, 0], idx[inside, 1], idx[inside, 2]] == cls[inside]).sum()
+        n_voxel += inside.sum()
+        for cam in ("CAM_FRONT", "CAM_BACK_LEFT", "CAM_FRONT_RIGHT"):
+            K, e2c, inst, depth = _camera(nusc, sample, cam)
+            ok, u, v, z = _project(p_ego, K, e2c, inst.shape)
+            pix_cls = inst[v[ok], u[ok]] % 32
+            same_pixel += (pix_cls == cls[ok]).sum()
+            n_pixel += ok.sum()
+            # depth is compared where it is defined to 0.2 m: where the depth map is locally smooth
+            # (at grazing ground one 96 x 264 pixel spans metres of depth)
+            pad = np.pad(depth, 1, mode="edge")
+            win = np.stack([pad[1 + dy : 1 + dy + depth.shape[0], 1 + dx : 1 + dx + depth.shape[1]]
+                            for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+            with np.errstate(invalid="ignore"):  # sky is inf
+                smooth = (win.max(0) - win.min(0)) < 0.3
+            sel = smooth[v[ok], u[ok]]
+            depth_ok += (np.abs(depth[v[ok], u[ok]] - z[ok]) < 0.2)[sel].sum()
+            n_depth += sel.sum()
+    assert n_pixel > 1000 and n_voxel > 1000
+    assert same_pixel / n_pixel >= 0.95, same_pixel / n_pixel
+    assert same_voxel / n_voxel >= 0.95, same_voxel / n_voxel
+    assert depth_ok / n_depth >= 0.90, depth_ok / n_depth
+
+
+def test_camera_mask_is_what_camera_rays_reach(world):
+    """Independent check: march (every 7th of) the camera rays through the labels in 2 cm steps."""
+    from radocc.data.cameras import nuscenes_rig
+    from radocc.ops import generate_rays
+
+    out, summary, nusc = world
+    cfg = PRESETS["mini"]
+    grid = cfg.grid
+    sample = nusc.sample[0]
+    scene = nusc.get("scene", sample["scene_token"])["name"]
+    with np.load(Path(out) / "gts" / scene / sample["token"] / "labels.npz") as gt:
+        sem, mask_cam = gt["semantics"], gt["mask_camera"]
+    K, T = nuscenes_rig(*cfg.image)
+    o, d = generate_rays(K[None], T[None], *cfg.image)
+    o, d = o.reshape(-1, 3).double().numpy()[::7], d.reshape(-1, 3).double().numpy()[::7]
+    occ = sem != FREE
+    reached = np.zeros_like(occ)
+    lo, vs, shape = np.array(grid.lower), np.array(grid.voxel_size), np.array(grid.shape)
+    t = np.arange(0.0, 60.0, 0.02)
+    for r in range(len(o)):
+        p = o[r] + t[:, None] * d[r]
+        ijk = np.floor((p - lo) / vs).astype(int)
+        ins = np.all((ijk >= 0) & (ijk < shape), 1)
+        ijk = ijk[ins]
+        hit = occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+        stop = np.argmax(hit) + 1 if hit.any() else len(ijk)
+        reached[ijk[:stop, 0], ijk[:stop, 1], ijk[:stop, 2]] = True
+    # every voxel the (sub-sampled) rays reach is in the mask; the mask holds nothing unreachable
+    assert mask_cam[reached].mean() > 0.99
+    assert mask_cam.dtype == np.uint8 and set(np.unique(mask_cam)) <= {0, 1}
+    assert 0.01 < mask_cam.mean() < 0.6
+
+
+def test_same_seed_gives_byte_identical_files(world, tmp_path):
+    out, summary, _ = world
+    again = tmp_path / "again"
+    synthesize(again, scenes=2, frames=2, seed=3, progress=False)
+
+    def digest(root):
+        return {str(p.relative_to(root)): hashlib.md5(p.read_bytes()).hexdigest()
+                for p in sorted(Path(root).rglob("*")) if p.is_file() and p.name != "synth_summary.json"}
+
+    a, b = digest(out), digest(again)
+    assert a.keys() == b.keys() and len(a) > 50
+    assert a == b
+
+
+def test_class_frequencies_look_like_a_street(world):
+    _, summary, _ = world
+    f = summary["class_frequency"]
+    assert f["free"] > 0.6
+    solids = {k: v for k, v in f.items() if k != "free"}
+    top = sorted(solids, key=solids.get, reverse=True)[:4]
+    assert {"driveable_surface", "manmade"} <= set(top)
+    assert f["pedestrian"] < f["car"] < f["driveable_surface"]
+
+
+@pytest.mark.slow
+def test_occ3d_preset_matches_the_real_label_file_format(occ3d_sample, tmp_path):
+    synthesize(tmp_path, scenes=1, frames=1, seed=0, preset="occ3d", progress=False)
+    files = list((tmp_path / "gts").rglob("labels.npz"))
+    assert len(files) == 1
+    with np.load(files[0]) as ours:
+        assert sorted(ours.files) == sorted(occ3d_sample)
+        for k in ours.files:
+            assert ours[k].dtype == occ3d_sample[k].dtype and ours[k].shape == occ3d_sample[k].shape, k
