@@ -114,6 +114,8 @@ def test_lidar_points_land_on_pixels_and_voxels_of_their_own_class(world):
             sel = smooth[v[ok], u[ok]]
             depth_ok += (np.abs(depth[v[ok], u[ok]] - z[ok]) < 0.2)[sel].sum()
             n_depth += sel.sum()
+    print(f"self-check: pixel class {same_pixel / n_pixel:.4f}, voxel class {same_voxel / n_voxel:.4f}, "
+          f"depth within 0.2 m {depth_ok / n_depth:.4f} ({n_pixel} projections, {n_voxel} points)")
     assert n_pixel > 1000 and n_voxel > 1000
     assert same_pixel / n_pixel >= 0.95, same_pixel / n_pixel
     assert same_voxel / n_voxel >= 0.95, same_voxel / n_voxel
@@ -148,6 +150,7 @@ def test_camera_mask_is_what_camera_rays_reach(world):
         stop = np.argmax(hit) + 1 if hit.any() else len(ijk)
         reached[ijk[:stop, 0], ijk[:stop, 1], ijk[:stop, 2]] = True
     # every voxel the (sub-sampled) rays reach is in the mask; the mask holds nothing unreachable
+    print(f"self-check: mask_camera holds {mask_cam[reached].mean():.4f} of the voxels marched rays reach")
     assert mask_cam[reached].mean() > 0.99
     assert mask_cam.dtype == np.uint8 and set(np.unique(mask_cam)) <= {0, 1}
     assert 0.01 < mask_cam.mean() < 0.6

@@ -233,22 +233,26 @@ def generate_world(rng: np.random.Generator, half_extent: float = 70.0, raster_r
         return np.array([rng.uniform(*r) for r in SIZES[name]])
 
     lanes = [-road_w / 4, road_w / 4]
-    # vehicles: parked along the road edge or driving in lanes
-    vehicle_classes = ["car"] * 8 + ["truck", "bus", "trailer", "construction_vehicle", "motorcycle", "bicycle"] * 1
-    for _ in range(rng.integers(12, 22)):
-        name = vehicle_classes[rng.integers(len(vehicle_classes))]
+    # vehicles: one of every vehicle class, then more cars and random extras; parked along the road
+    # edge or driving in a lane, mostly near the stretch the ego drives (x in [-30, 50])
+    wanted = ["car"] * 4 + ["truck", "bus", "trailer", "construction_vehicle", "motorcycle", "bicycle"]
+    extras = ["car"] * 6 + ["truck", "bus", "trailer", "construction_vehicle", "motorcycle", "bicycle"]
+    wanted += [extras[rng.integers(len(extras))] for _ in range(rng.integers(6, 14))]
+    for name in wanted:
         l, w, h = size_of(name)
-        moving = rng.random() < 0.5 and name not in ("trailer",)
-        lane = rng.integers(2)
-        y = lanes[lane] if moving else (1 if lane else -1) * (road_w / 2 - w / 2 - 0.2)
-        x = rng.uniform(-half_extent + 10, half_extent - 10)
-        if not free_spot(x, y, l / 2 + 1.0):
+        for _attempt in range(8):
+            moving = rng.random() < 0.5 and name != "trailer"
+            lane = rng.integers(2)
+            y = lanes[lane] if moving else (1 if lane else -1) * (road_w / 2 - w / 2 - 0.2)
+            x = rng.uniform(-35.0, 55.0) if rng.random() < 0.8 else rng.uniform(-half_extent + 8, half_extent - 8)
+            if free_spot(x, y, l / 2 + 1.0):
+                break
+        else:
             continue
-        yaw = 0.0 if lane == 1 else math.pi
-        yaw += rng.normal(0, 0.03)
+        yaw = (0.0 if lane == 1 else math.pi) + rng.normal(0, 0.03)
         i = add("box", name, (x, y, h / 2), (l, w, h), yaw, thing=True)
         if moving:
-            spd = rng.uniform(2.0, 8.0) if name not in ("bicycle",) else rng.uniform(1.5, 4.0)
+            spd = rng.uniform(1.5, 4.0) if name == "bicycle" else rng.uniform(2.0, 8.0)
             movers.append(Mover(i, np.array([x, y]), np.array([math.cos(yaw), math.sin(yaw)]), spd))
     # pedestrians on the sidewalks, some walking
     for _ in range(rng.integers(6, 16)):
@@ -265,15 +269,15 @@ def generate_world(rng: np.random.Generator, half_extent: float = 70.0, raster_r
             movers.append(Mover(i, np.array([x, y]), np.array([d, 0.0]), rng.uniform(0.8, 1.6)))
     # barriers and cones at a work zone by the road edge; others (debris, pushables)
     for _ in range(rng.integers(1, 3)):
-        x0, side = rng.uniform(-40, 40), rng.choice([-1, 1])
+        x0, side = rng.uniform(-25, 45), rng.choice([-1, 1])
         for k in range(rng.integers(3, 7)):
             l, w, h = size_of("barrier")
-            x, y = x0 + k * (l + 0.3), side * (road_w / 2 - 0.6)
+            x, y = x0 + k * (l + 0.3), side * (road_w / 2 - 0.35)
             if free_spot(x, y, l / 2):
                 add("box", "barrier", (x, y, h / 2), (l, w, h), 0.0, thing=True)
         for k in range(rng.integers(2, 6)):
             l, w, h = size_of("traffic_cone")
-            x, y = x0 + rng.uniform(-6, 6), side * (road_w / 2 - rng.uniform(1.2, 2.5))
+            x, y = x0 + rng.uniform(-6, 6), side * (road_w / 2 - rng.uniform(0.8, 1.4))
             if free_spot(x, y, 0.4):
                 add("box", "traffic_cone", (x, y, h / 2), (l, w, h), 0.0, thing=True)
     for _ in range(rng.integers(2, 6)):
@@ -285,11 +289,11 @@ def generate_world(rng: np.random.Generator, half_extent: float = 70.0, raster_r
 
     # the ego drives in the right-hand lane, along +x, through the scene
     ego_speed = rng.uniform(3.0, 7.0)
-    ego_start = np.array([rng.uniform(-20.0, -10.0), lanes[1] - 0.2])
+    ego_start = np.array([rng.uniform(-20.0, -10.0), lanes[1]])
     # keep the ego's lane clear along the stretch it drives (parked and moving things alike)
     x_end = ego_start[0] + ego_speed * duration + 15.0
     keep = [i for i, p in enumerate(prims)
-            if not (i in things and abs(p.center[1] - ego_start[1]) < 2.0 and ego_start[0] - 6 < p.center[0] < x_end)]
+            if not (i in things and abs(p.center[1] - ego_start[1]) < 1.4 + p.size[1] / 2 and ego_start[0] - 6 < p.center[0] < x_end)]
     remap = {old: new for new, old in enumerate(keep)}
     prims = [prims[i] for i in keep]
     things = [remap[i] for i in things if i in remap]
