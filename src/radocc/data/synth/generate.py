@@ -216,9 +216,11 @@ def lidar_directions(n_az: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def synthesize(out: str | Path, scenes: int = 8, frames: int = 8, seed: int = 0, preset: str = "mini",
-               val_fraction: float = 0.25, progress: bool = True) -> dict:
+               val_fraction: float = 0.25, progress: bool = True, image: tuple[int, int] | None = None,
+               lidar_azimuths: int | None = None) -> dict:
     """Generate ``scenes`` scenes of ``frames`` keyframes into ``out`` (see the module docstring).
 
+    ``image`` and ``lidar_azimuths`` override the preset's stored image size and LiDAR resolution.
     Returns a summary: per-frame seconds, class frequencies of the Occ3D labels, the split.
     """
     import time
@@ -230,7 +232,13 @@ def synthesize(out: str | Path, scenes: int = 8, frames: int = 8, seed: int = 0,
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     if scenes < 1 or frames < 1:
         raise ValueError(f"scenes and frames must be >= 1, got {scenes} and {frames}")
+    import dataclasses
+
     cfg = PRESETS[preset]
+    if image is not None:
+        cfg = dataclasses.replace(cfg, image=tuple(image))
+    if lidar_azimuths is not None:
+        cfg = dataclasses.replace(cfg, lidar_azimuths=int(lidar_azimuths))
     out = Path(out)
     H, W = cfg.image
     K_all, cam2ego_all = nuscenes_rig(H, W)
