@@ -1,11 +1,10 @@
 """Cost of one RenderedDistillation call against one student training step (demo-like config).
 
 One call = sample rays, render teacher (no_grad) and student on the same samples, RDC + SAD + KL,
-then backward to the student's logits. The student step = forward + backward of a camera-only
-occupancy model on one sample. Until the project's student exists (issue [models]), the step is a
-stand-in of the size the issue names: torchvision ResNet-18 trunk on 6 x 64 x 176 images, an
-LSS-style lift (depth bins x context, scatter-add into a 100 x 100 x 8 grid), 3 Conv3d and a
-linear head to 18 classes, cross-entropy. Same process; the ratio is distill / step.
+then backward to the student's logits. The student step = forward + backward + AdamW of the project's `tiny`
+student (configs/tiny.toml: ResNet-18, 6 x 64 x 176 images, LSS into a 100 x 100 x 8 grid, SSC
+decoder) on one sample, cross-entropy. ``--stand-in`` times the earlier stand-in model instead.
+Same process; the ratio is distill / step.
 
     python benchmarks/distill.py [--rays 4096 16384 67584] [--json out.json]
 """
@@ -81,42 +80,57 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--stand-in", action="store_true", help="time the stand-in student, not configs/tiny.toml")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     K, T = nuscenes_rig(H, W)
-    student = StandInStudent(K, T)
+    if args.stand_in:
+        student = StandInStudent(K, T)
+        images = torch.randn(6, 3, H, W)
+        run_student = student
+        name = "stand-in (ResNet-18 trunk + LSS lift + 3 Conv3d)"
+    else:
+        from radocc.models import CameraStudent, load_config
+
+        student = CameraStudent(load_config(str(Path(__file__).resolve().parents[1] / "configs" / "tiny.toml")))
+        images = torch.randn(1, 6, 3, H, W)
+        geo = (K[None], T[None], torch.eye(3).expand(1, 6, 3, 3).clone(), torch.eye(4)[None])
+
+        def run_student(x):
+            return student(x, *geo)["logits"]
+
+        name = "radocc tiny student (configs/tiny.toml)"
     opt = torch.optim.AdamW(student.parameters(), lr=1e-4)
-    images = torch.randn(6, 3, H, W)
     target = torch.randint(0, 18, (1, *GRID.shape))
     teacher_logits = torch.randn(1, 18, *GRID.shape) * 2
     seg = (torch.arange(H)[:, None] // 8 * 32 + torch.arange(W)[None] // 8).expand(1, 6, H, W).contiguous()
 
     def student_step():
         opt.zero_grad()
-        F.cross_entropy(student(images), target).backward()
+        F.cross_entropy(run_student(images), target).backward()
         opt.step()
 
     def distill_call(rd):
-        logits = student(images).detach().requires_grad_()  # time the distillation part only
+        logits = run_student(images).detach().requires_grad_()  # time the distillation part only
         losses = rd(teacher_logits, logits, K[None], T[None], (H, W), segments=seg)
         sum(losses.values()).backward()
 
     student_step()
     t_step = timed(student_step, args.repeats)
     print(f"demo-like config: grid {GRID.shape}, 6 x {H} x {W} images, {torch.get_num_threads()} threads")
-    print(f"stand-in student training step (fwd+bwd+AdamW): {t_step:.3f} s")
+    print(f"{name} training step (fwd+bwd+AdamW): {t_step:.3f} s")
     rows = []
     print(f"  {'rays':>7s} {'distill s':>10s} {'ratio to step':>14s}")
     for n in args.rays:
         rd = RenderedDistillation(GRID, num_rays=n)
-        t_fwd = timed(lambda: student(images), args.repeats)
+        t_fwd = timed(lambda: run_student(images), args.repeats)
         distill_call(rd)
         t_total = timed(lambda: distill_call(rd), args.repeats) - t_fwd  # remove the student forward it re-runs
         rows.append({"rays": n, "distill_seconds": t_total, "ratio_to_student_step": t_total / t_step})
         print(f"  {n:7d} {t_total:10.3f} {t_total / t_step:13.1%}")
     doc = {"benchmark": "distill", "grid": GRID.shape, "image": [H, W], "student_step_seconds": t_step,
-           "student": "stand-in (ResNet-18 trunk + LSS lift + 3 Conv3d)", "results": rows}
+           "student": name, "results": rows}
     print("\nJSON " + json.dumps(doc))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

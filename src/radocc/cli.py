@@ -11,12 +11,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="radocc", description=__doc__)
     parser.add_argument("--version", action="version", version=f"radocc {__version__}")
     sub = parser.add_subparsers(dest="command")
+    from radocc.commands import export as export_cmd
     from radocc.commands import prepare as prepare_cmd
+    from radocc.commands import profile as profile_cmd
     from radocc.commands import render as render_cmd
     from radocc.commands import segments as segments_cmd
     from radocc.commands import synth as synth_cmd
 
+    export_cmd.add_parser(sub)
     prepare_cmd.add_parser(sub)
+    profile_cmd.add_parser(sub)
     render_cmd.add_parser(sub)
     segments_cmd.add_parser(sub)
     synth_cmd.add_parser(sub)

@@ -1,0 +1,99 @@
+"""``radocc profile --config C``: parameters, training and inference seconds per sample of the
+student, the teacher and the distillation step, like the paper's supplementary complexity table."""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+
+def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | None = None) -> list[dict]:
+    import torch
+    import torch.nn.functional as F
+
+    from radocc.data.cameras import nuscenes_rig
+    from radocc.distill import RenderedDistillation
+    from radocc.models import CameraStudent, FusionTeacher, load_config
+
+    if threads:
+        torch.set_num_threads(threads)
+    cfg = load_config(config)
+    grid = cfg.grid.build()
+    h, w = cfg.student.image_size
+    K, T = nuscenes_rig(h, w)
+    k = cfg.student.history
+    inp = dict(images=torch.randn(1, 6, 3, h, w), K=K[None], cam2ego=T[None], img_aug=torch.eye(3).expand(1, 6, 3, 3).clone(),
+               bda=torch.eye(4)[None])
+    if k:
+        inp.update(history_images=torch.randn(1, k, 6, 3, h, w), history_poses=torch.eye(4).expand(1, k, 4, 4).clone())
+    n_pts = 30000
+    pts = [torch.rand(n_pts, 5) * torch.tensor([grid.upper[0] - grid.lower[0], grid.upper[1] - grid.lower[1], 4.0, 255.0, 0.0])
+           + torch.tensor([grid.lower[0], grid.lower[1], -1.0, 0.0, 0.0])]
+    target = torch.randint(0, 18, (1, *grid.shape))
+    seg = torch.zeros(1, 6, h, w, dtype=torch.long)
+    student, teacher = CameraStudent(cfg), FusionTeacher(cfg)
+    distill = RenderedDistillation(grid, num_rays=num_rays)
+
+    def timed(fn):
+        fn()
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return statistics.median(ts)
+
+    def train_student():
+        student.train()
+        F.cross_entropy(student(**inp)["logits"], target).backward()
+
+    def infer_student():
+        student.eval()
+        with torch.no_grad():
+            student(**inp)
+
+    def train_teacher():
+        teacher.train()
+        F.cross_entropy(teacher(pts, **inp)["logits"], target).backward()
+
+    def infer_teacher():
+        teacher.eval()
+        with torch.no_grad():
+            teacher(pts, **inp)
+
+    def train_distill():
+        student.train()
+        teacher.eval()
+        with torch.no_grad():
+            t_logits = teacher(pts, **inp)["logits"]
+        s_logits = student(**inp)["logits"]
+        loss = F.cross_entropy(s_logits, target) + sum(distill(t_logits, s_logits, inp["K"], inp["cam2ego"], (h, w),
+                                                               inp["img_aug"], inp["bda"], segments=seg).values())
+        loss.backward()
+
+    params = lambda m: sum(p.numel() for p in m.parameters()) / 1e6  # noqa: E731
+    rows = [
+        {"model": "student (baseline)", "train_s": timed(train_student), "infer_s": timed(infer_student), "params_m": params(student)},
+        {"model": "teacher", "train_s": timed(train_teacher), "infer_s": timed(infer_teacher), "params_m": params(teacher)},
+        {"model": "student + distillation", "train_s": timed(train_distill), "infer_s": None, "params_m": params(student)},
+    ]
+    rows[2]["infer_s"] = rows[0]["infer_s"]  # distillation changes nothing at inference
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    rows = profile(args.config, args.repeats, args.rays, args.threads)
+    print(f"| Model ({args.config}) | Training (s/sample) | Inference (s/sample) | #Param |")
+    print("| --- | ---: | ---: | ---: |")
+    for r in rows:
+        print(f"| {r['model']} | {r['train_s']:.2f} | {r['infer_s']:.2f} | {r['params_m']:.2f}M |")
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("profile", help="parameters and seconds per sample of student, teacher, distillation step")
+    p.add_argument("--config", required=True, help="preset name (tiny, r50, swinb) or TOML path")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--rays", type=int, default=4096, help="rays per distillation step")
+    p.add_argument("--threads", type=int, default=None)
+    p.set_defaults(func=run)

@@ -1,0 +1,124 @@
+"""Typed model/data configs (dataclasses, a docstring per field) loaded from TOML files in configs/."""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from radocc.ops import VoxelGrid
+
+
+@dataclass
+class GridConfig:
+    """The voxel grid of the labels and logits."""
+
+    lower: tuple[float, float, float] = (-40.0, -40.0, -1.0)
+    """Box lower corner (m, ego frame)."""
+    upper: tuple[float, float, float] = (40.0, 40.0, 5.4)
+    """Box upper corner (m)."""
+    voxel_size: tuple[float, float, float] = (0.4, 0.4, 0.4)
+    """Voxel edge per axis (m)."""
+
+    def build(self) -> VoxelGrid:
+        return VoxelGrid(tuple(self.lower), tuple(self.upper), tuple(self.voxel_size))
+
+
+@dataclass
+class StudentConfig:
+    """Camera-only student (BEVDet/BEVStereo-style)."""
+
+    backbone: str = "resnet50"
+    """torchvision ``resnet18/34/50/101`` or timm ``swin_base_patch4_window12_384``."""
+    backbone_weights: str | None = None
+    """Path to backbone weights (.pth); None = random init. Nothing is downloaded."""
+    image_size: tuple[int, int] = (256, 704)
+    """Network input (H, W)."""
+    neck_channels: int = 256
+    """FPN output channels (stride 16)."""
+    depth_min: float = 1.0
+    """First depth bin (m), BEVDet: 1."""
+    depth_max: float = 45.0
+    """Depth range end (m), BEVDet: 45."""
+    depth_step: float = 0.5
+    """Depth bin size (m), BEVDet: 0.5."""
+    context_channels: int = 64
+    """Channels of the lifted volume."""
+    history: int = 0
+    """History frames fused by warping (paper: 3 on val, 8 on test)."""
+    decoder: str = "ssc"
+    """``ssc`` (3D conv blocks, concatenated, linear projection) or ``bev`` (FlashOcc channel-to-height)."""
+    decoder_channels: int = 64
+    """Channels inside the decoder."""
+    decoder_blocks: int = 3
+    """Number of decoder blocks."""
+    num_classes: int = 18
+    """C + 1 (free is the last class)."""
+
+
+@dataclass
+class TeacherConfig:
+    """LiDAR (+ camera) teacher (paper Sec. 3.2, supp. Table 3)."""
+
+    use_camera: bool = True
+    """False = LiDAR-only variant."""
+    lidar_channels: int = 32
+    """Channels of the SECOND-style encoder."""
+    fusion_channels: int = 64
+    """Channels after camera-LiDAR fusion."""
+
+
+@dataclass
+class ModelConfig:
+    """A preset: grid, student, teacher."""
+
+    name: str = "custom"
+    """Preset name."""
+    grid: GridConfig = field(default_factory=GridConfig)
+    student: StudentConfig = field(default_factory=StudentConfig)
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+
+
+def _build(cls, data: dict, where: str):
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected a table, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {unknown}; known: {sorted(fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        f = fields[name]
+        sub = {"grid": GridConfig, "student": StudentConfig, "teacher": TeacherConfig}.get(name) if cls is ModelConfig else None
+        if sub is not None:
+            kwargs[name] = _build(sub, value, f"{where}.{name}")
+            continue
+        default = getattr(cls(), name) if name != "name" else ""
+        if isinstance(default, tuple):
+            if not isinstance(value, list) or len(value) != len(default):
+                raise ValueError(f"{where}.{name}: expected a list of {len(default)} numbers, got {value!r}")
+            value = tuple(value)
+        elif isinstance(default, bool) and not isinstance(value, bool):
+            raise ValueError(f"{where}.{name}: expected true/false, got {value!r}")
+        elif isinstance(default, int) and not isinstance(default, bool) and (not isinstance(value, int) or isinstance(value, bool)):
+            raise ValueError(f"{where}.{name}: expected an integer, got {value!r}")
+        elif isinstance(default, float) and not isinstance(value, (int, float)):
+            raise ValueError(f"{where}.{name}: expected a number, got {value!r}")
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def load_config(path: str | Path) -> ModelConfig:
+    """Read a TOML preset; unknown or mistyped fields are refused with the field named."""
+    path = Path(path)
+    if not path.exists():
+        builtin = Path(__file__).resolve().parents[3] / "configs" / f"{path.name}.toml"
+        if builtin.exists():
+            path = builtin
+        else:
+            raise FileNotFoundError(f"{path}: config not found")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML ({err})") from err
+    return _build(ModelConfig, data, str(path))

@@ -1,0 +1,77 @@
+"""Export the camera-only student for deployment: cameras fixed at export time, images in, logits out.
+
+No LiDAR and no teacher code is on this path. ONNX (checked with ONNX Runtime) where ``onnx`` and
+``onnxruntime`` import; TorchScript otherwise.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+from torch import Tensor
+
+from radocc.models.student import CameraStudent
+from radocc.ops.voxel_pool import frustum_points, voxel_pool_index
+
+
+class DeployedStudent(nn.Module):
+    """The student with its camera geometry baked in: ``forward(images (1, N, 3, H, W)) -> logits``."""
+
+    def __init__(self, student: CameraStudent, K: Tensor, cam2ego: Tensor, img_aug: Tensor | None = None) -> None:
+        """K (N, 3, 3), cam2ego (N, 4, 4), img_aug (N, 3, 3) of the deployed rig (batch 1)."""
+        super().__init__()
+        if student.history:
+            raise ValueError("export supports students without history frames (history = 0)")
+        self.s = student.eval()
+        n = K.shape[0]
+        h, w = student.image_size
+        img_aug = torch.eye(3).expand(n, 3, 3) if img_aug is None else img_aug
+        fh, fw = -(-h // 16), -(-w // 16)
+        with torch.no_grad():
+            pts = frustum_points(K[None], cam2ego[None], img_aug[None], torch.eye(4)[None], (fh, fw), (h, w), student.view.depths)
+            index, inside = voxel_pool_index(pts, student.grid)
+        # Voxel pooling as gathers only: points sorted by voxel, a float64 cumulative sum, and per
+        # voxel the difference at its run's end and start (ONNX ScatterND mis-adds duplicate indices).
+        idx = torch.where(inside.reshape(-1), index.reshape(-1), torch.full_like(index.reshape(-1), student.grid.num_voxels))
+        order = torch.argsort(idx, stable=True)
+        counts = torch.bincount(idx, minlength=student.grid.num_voxels + 1)[: student.grid.num_voxels]
+        ends = torch.cumsum(counts, 0)
+        self.register_buffer("order", order)
+        self.register_buffer("starts", ends - counts)
+        self.register_buffer("ends", ends)
+        self.depth_bins = int(student.view.depths.numel())
+
+    def forward(self, images: Tensor) -> Tensor:
+        s = self.s
+        b, n = images.shape[:2]
+        c4, c5 = s.backbone(images.flatten(0, 1))
+        f = s.neck(c4, c5)
+        x = s.view.net(f)
+        d = self.depth_bins
+        depth = x[:, :d].softmax(1)
+        ctx = x[:, d:]
+        c = s.view.c
+        lifted = (depth[:, None] * ctx[:, :, None]).view(b, n, c, d, f.shape[-2], f.shape[-1]).permute(0, 1, 3, 4, 5, 2)
+        pts = lifted.reshape(-1, c)[self.order].double()  # (M, C), sorted by voxel (batch 1)
+        cs = torch.cat([pts.new_zeros(1, c), torch.cumsum(pts, 0)], 0)
+        vol = (cs[self.ends] - cs[self.starts]).float()  # (V, C)
+        vol = vol.view(1, *s.grid.shape, c).permute(0, 4, 1, 2, 3)
+        return s.decoder(s.encoder(vol))
+
+
+def export_student(student: CameraStudent, K: Tensor, cam2ego: Tensor, out: str | Path, fmt: str = "onnx") -> Path:
+    """Write the deployed student as ONNX (opset 17) or TorchScript; returns the path."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model = DeployedStudent(student, K, cam2ego).eval()
+    h, w = student.image_size
+    example = torch.randn(1, K.shape[0], 3, h, w)
+    if fmt == "onnx":
+        torch.onnx.export(model, (example,), str(out), input_names=["images"], output_names=["logits"], opset_version=17,
+                          dynamo=False)
+    elif fmt == "torchscript":
+        torch.jit.trace(model, (example,)).save(str(out))
+    else:
+        raise ValueError(f"format must be 'onnx' or 'torchscript', got {fmt!r}")
+    return out

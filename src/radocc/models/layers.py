@@ -1,0 +1,117 @@
+"""Backbones, neck and occupancy decoders."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+
+def load_weights(module: nn.Module, path: str | None, what: str) -> None:
+    """Load a state dict from a local path (weights_only); nothing is downloaded."""
+    if path is None:
+        return
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{what} weights not found: {p} (radocc downloads nothing; pass a local .pth)")
+    state = torch.load(p, map_location="cpu", weights_only=True)
+    state = state.get("state_dict", state) if isinstance(state, dict) else state
+    missing, unexpected = module.load_state_dict(state, strict=False)
+    if len(missing) > 0.5 * len(module.state_dict()):
+        raise ValueError(f"{p}: does not fit the {what} ({len(missing)} missing keys, e.g. {missing[:3]})")
+
+
+class ImageBackbone(nn.Module):
+    """Stride-16 and stride-32 features from a torchvision ResNet or a timm Swin."""
+
+    def __init__(self, name: str, weights: str | None = None, image_size: tuple[int, int] = (256, 704)) -> None:
+        super().__init__()
+        if name.startswith("resnet"):
+            import torchvision
+
+            net = getattr(torchvision.models, name)(weights=None)
+            load_weights(net, weights, name)
+            self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2)
+            self.c4, self.c5 = net.layer3, net.layer4
+            ch = [m.conv3.out_channels if hasattr(m, "conv3") else m.conv2.out_channels for m in (net.layer3[-1], net.layer4[-1])]
+            self.kind, self.out_channels = "resnet", ch
+        elif name.startswith("swin"):
+            import timm
+
+            net = timm.create_model(name, pretrained=False, features_only=True, out_indices=(2, 3), img_size=tuple(image_size))
+            load_weights(net, weights, name)
+            self.net, self.kind = net, "swin"
+            self.out_channels = list(net.feature_info.channels())
+        else:
+            raise ValueError(f"unknown backbone {name!r} (torchvision resnet* or timm swin*)")
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        if self.kind == "resnet":
+            c4 = self.c4(self.stem(x))
+            return c4, self.c5(c4)
+        c4, c5 = self.net(x)
+        return c4.permute(0, 3, 1, 2).contiguous(), c5.permute(0, 3, 1, 2).contiguous()  # timm swin is NHWC
+
+
+class FPNNeck(nn.Module):
+    """BEVDet's CustomFPN: stride-32 upsampled onto stride-16, fused to ``out_channels``."""
+
+    def __init__(self, in_channels: list[int], out_channels: int) -> None:
+        super().__init__()
+        self.lat4 = nn.Conv2d(in_channels[0], out_channels, 1)
+        self.lat5 = nn.Conv2d(in_channels[1], out_channels, 1)
+        self.out = nn.Sequential(nn.Conv2d(out_channels, out_channels, 3, padding=1), nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))
+
+    def forward(self, c4: Tensor, c5: Tensor) -> Tensor:
+        x = self.lat4(c4) + F.interpolate(self.lat5(c5), size=c4.shape[-2:], mode="bilinear", align_corners=False)
+        return self.out(x)
+
+
+def conv3d_block(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv3d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm3d(cout), nn.ReLU(inplace=True))
+
+
+class SSCDecoder(nn.Module):
+    """The paper's SSC-style decoder: 3D conv blocks whose outputs are concatenated, then a linear
+    (1x1x1) projection to C + 1 classes."""
+
+    def __init__(self, in_channels: int, channels: int, blocks: int, num_classes: int) -> None:
+        super().__init__()
+        self.blocks = nn.ModuleList([conv3d_block(in_channels if i == 0 else channels, channels) for i in range(blocks)])
+        self.head = nn.Conv3d(channels * blocks, num_classes, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        outs = []
+        for b in self.blocks:
+            x = b(x)
+            outs.append(x)
+        return self.head(torch.cat(outs, 1))
+
+
+class BEVDecoder(nn.Module):
+    """FlashOcc-style: fold height into channels, 2D convs, then channel-to-height."""
+
+    def __init__(self, in_channels: int, channels: int, blocks: int, num_classes: int, height: int) -> None:
+        super().__init__()
+        layers, c = [], in_channels * height
+        for _ in range(blocks):
+            layers += [nn.Conv2d(c, channels * 4, 3, padding=1, bias=False), nn.BatchNorm2d(channels * 4), nn.ReLU(inplace=True)]
+            c = channels * 4
+        self.convs = nn.Sequential(*layers)
+        self.head = nn.Conv2d(c, num_classes * height, 1)
+        self.num_classes, self.height = num_classes, height
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, c, X, Y, Z = x.shape
+        y = self.head(self.convs(x.permute(0, 1, 4, 2, 3).reshape(b, c * Z, X, Y)))
+        return y.view(b, self.num_classes, Z, X, Y).permute(0, 1, 3, 4, 2).contiguous()
+
+
+def build_decoder(kind: str, in_channels: int, channels: int, blocks: int, num_classes: int, height: int) -> nn.Module:
+    if kind == "ssc":
+        return SSCDecoder(in_channels, channels, blocks, num_classes)
+    if kind == "bev":
+        return BEVDecoder(in_channels, channels, blocks, num_classes, height)
+    raise ValueError(f"decoder must be 'ssc' or 'bev', got {kind!r}")

@@ -1,0 +1,85 @@
+"""Camera-only student (paper Sec. 3.2): image backbone, FPN, LSS view transform, temporal fusion,
+3D encoder, occupancy decoder."""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+from torch import Tensor
+
+from radocc.models.config import ModelConfig
+from radocc.models.layers import FPNNeck, ImageBackbone, build_decoder, conv3d_block
+from radocc.ops import VoxelGrid
+from radocc.ops.voxel_pool import frustum_points, voxel_pool, voxel_pool_index, warp_volume
+
+
+class LSSViewTransform(nn.Module):
+    """Per-pixel depth distribution (softmax over bins) x context features, pooled into voxels."""
+
+    def __init__(self, in_channels: int, context_channels: int, depths: Tensor, grid: VoxelGrid) -> None:
+        super().__init__()
+        self.register_buffer("depths", depths, persistent=False)
+        self.net = nn.Conv2d(in_channels, len(depths) + context_channels, 1)
+        self.c, self.grid = context_channels, grid
+
+    def forward(self, feats: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor,
+                image_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
+        """feats (B, N, C, h, w) -> volume (B, C_ctx, X, Y, Z) and depth probabilities (B, N, D, h, w)."""
+        b, n, c, h, w = feats.shape
+        x = self.net(feats.flatten(0, 1))
+        depth = x[:, : len(self.depths)].softmax(1)
+        ctx = x[:, len(self.depths):]
+        lifted = depth[:, None] * ctx[:, :, None]  # (BN, C, D, h, w)
+        lifted = lifted.view(b, n, self.c, len(self.depths), h, w).permute(0, 1, 3, 4, 5, 2)  # (B, N, D, h, w, C)
+        with torch.no_grad():
+            pts = frustum_points(K, cam2ego, img_aug, bda, (h, w), image_hw, self.depths)
+            index, inside = voxel_pool_index(pts, self.grid)
+        return voxel_pool(lifted, index, inside, b, self.grid), depth.view(b, n, -1, h, w)
+
+
+class CameraStudent(nn.Module):
+    """Camera-only occupancy model. ``forward`` takes images and camera geometry only (no LiDAR).
+
+    Returns a dict: ``logits`` (B, C+1, X, Y, Z), ``features`` (B, F, X, Y, Z) (the volume used by
+    feature KD), ``depth`` (B, N, D, h, w).
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        s = cfg.student
+        self.cfg, self.grid = cfg, cfg.grid.build()
+        self.image_size = tuple(s.image_size)
+        self.backbone = ImageBackbone(s.backbone, s.backbone_weights, self.image_size)
+        self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
+        depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
+        self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid)
+        self.history = s.history
+        c = s.context_channels
+        self.temporal = conv3d_block(c * (s.history + 1), c) if s.history else nn.Identity()
+        self.encoder = conv3d_block(c, c)
+        self.decoder = build_decoder(s.decoder, c, s.decoder_channels, s.decoder_blocks, s.num_classes, self.grid.shape[2])
+        self.feature_channels = c
+
+    def encode(self, images: Tensor, K, cam2ego, img_aug, bda) -> tuple[Tensor, Tensor]:
+        b, n = images.shape[:2]
+        c4, c5 = self.backbone(images.flatten(0, 1))
+        f = self.neck(c4, c5)
+        f = f.view(b, n, *f.shape[1:])
+        return self.view(f, K, cam2ego, img_aug, bda, tuple(images.shape[-2:]))
+
+    def forward(self, images: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor,
+                history_images: Tensor | None = None, history_poses: Tensor | None = None) -> dict[str, Tensor]:
+        """images (B, N, 3, H, W); K (B, N, 3, 3); cam2ego (B, N, 4, 4); img_aug (B, N, 3, 3);
+        bda (B, 4, 4); history_images (B, k, N, 3, H, W); history_poses (B, k, 4, 4) history -> current."""
+        vol, depth = self.encode(images, K, cam2ego, img_aug, bda)
+        if self.history:
+            if history_images is None or history_poses is None:
+                raise ValueError(f"this student fuses {self.history} history frames: pass history_images and history_poses")
+            if history_images.shape[1] != self.history:
+                raise ValueError(f"history_images has {history_images.shape[1]} frames, the config says {self.history}")
+            vols = [vol]
+            for j in range(self.history):
+                hv, _ = self.encode(history_images[:, j], K, cam2ego, img_aug, bda)
+                vols.append(warp_volume(hv, history_poses[:, j], self.grid))
+            vol = self.temporal(torch.cat(vols, 1))
+        feats = self.encoder(vol)
+        return {"logits": self.decoder(feats), "features": feats, "depth": depth}

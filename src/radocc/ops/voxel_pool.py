@@ -1,0 +1,84 @@
+"""LSS view transform pieces: frustum points, voxel-pool indices, scatter-add pooling, volume warping.
+
+Pure tensor functions (BEVDet's "voxel pooling" by index/scatter-add with indices computed once per
+batch geometry and reused for every channel).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from radocc.ops.grid import VoxelGrid
+
+__all__ = ["frustum_points", "voxel_pool_index", "voxel_pool", "warp_volume"]
+
+
+def frustum_points(
+    K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor, feat_hw: tuple[int, int], image_hw: tuple[int, int],
+    depths: Tensor,
+) -> Tensor:
+    """Ego points of every (depth bin, feature pixel) of every view.
+
+    Args:
+        K: (B, N, 3, 3); cam2ego: (B, N, 4, 4); img_aug: (B, N, 3, 3); bda: (B, 4, 4).
+        feat_hw: feature map size (h, w); image_hw: augmented image size (H, W).
+        depths: (D,) z-depths (camera frame) of the bins, metres.
+    Returns:
+        (B, N, D, h, w, 3) points in the BEV-augmented ego frame.
+    """
+    h, w = feat_hw
+    H, W = image_hw
+    dev, dt = K.device, K.dtype
+    v, u = torch.meshgrid((torch.arange(h, device=dev, dtype=dt) + 0.5) * (H / h),
+                          (torch.arange(w, device=dev, dtype=dt) + 0.5) * (W / w), indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], -1)  # (h, w, 3) augmented-image pixel centres
+    M = torch.linalg.inv(img_aug @ K)  # (B, N, 3, 3): augmented pixel -> camera ray with z = 1
+    rays = torch.einsum("bnij,hwj->bnhwi", M, pix)
+    pts_cam = rays[:, :, None] * depths.to(dt)[None, None, :, None, None, None]  # (B, N, D, h, w, 3)
+    R = bda[:, None, :3, :3] @ cam2ego[..., :3, :3]  # (B, N, 3, 3)
+    t = (bda[:, None, :3, :3] @ cam2ego[..., :3, 3:4])[..., 0] + bda[:, None, :3, 3]
+    return torch.einsum("bnij,bndhwj->bndhwi", R, pts_cam) + t[:, :, None, None, None, :]
+
+
+def voxel_pool_index(points: Tensor, grid: VoxelGrid) -> tuple[Tensor, Tensor]:
+    """(B, ..., 3) points -> flat index into (B * X * Y * Z) voxels (B, ...) and an inside mask."""
+    b = points.shape[0]
+    idx, inside = grid.voxel_index(points)
+    flat = grid.flat_index(idx) + torch.arange(b, device=points.device).view(b, *([1] * (points.dim() - 2))) * grid.num_voxels
+    return flat, inside
+
+
+def voxel_pool(features: Tensor, index: Tensor, inside: Tensor, batch_size: int, grid: VoxelGrid) -> Tensor:
+    """Sum features of points into their voxels.
+
+    Args:
+        features: (B, ..., C) per point; index, inside: (B, ...) from :func:`voxel_pool_index`.
+    Returns:
+        (B, C, X, Y, Z).
+    """
+    c = features.shape[-1]
+    n = batch_size * grid.num_voxels
+    # points outside the grid go to one extra dump row that is dropped (no boolean indexing, so the
+    # op keeps static shapes and exports to ONNX)
+    flat_i = torch.where(inside.reshape(-1), index.reshape(-1), torch.full_like(index.reshape(-1), n))
+    vol = features.new_zeros(n + 1, c).index_add(0, flat_i, features.reshape(-1, c))
+    return vol[:n].view(batch_size, *grid.shape, c).permute(0, 4, 1, 2, 3).contiguous()
+
+
+def warp_volume(volume: Tensor, cur_from_prev: Tensor, grid: VoxelGrid) -> Tensor:
+    """Resample a previous frame's volume into the current frame (trilinear, zeros outside).
+
+    Args:
+        volume: (B, C, X, Y, Z) on ``grid`` in the previous (BEV-augmented) ego frame.
+        cur_from_prev: (B, 4, 4) previous ego -> current ego.
+    Returns:
+        (B, C, X, Y, Z) in the current frame. The identity transform returns ``volume`` exactly.
+    """
+    b = volume.shape[0]
+    centres = grid.centers(volume.device, volume.dtype).reshape(-1, 3)  # current-frame voxel centres
+    prev_from_cur = torch.linalg.inv(cur_from_prev.to(volume.dtype))
+    p = centres[None] @ prev_from_cur[:, :3, :3].transpose(1, 2) + prev_from_cur[:, None, :3, 3]
+    lo, hi = grid.lower_tensor(volume.device, volume.dtype), grid.upper_tensor(volume.device, volume.dtype)
+    g = ((p - lo) / (hi - lo) * 2 - 1).flip(-1).view(b, *grid.shape, 3)
+    return F.grid_sample(volume, g, mode="bilinear", padding_mode="zeros", align_corners=False)

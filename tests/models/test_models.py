@@ -1,0 +1,154 @@
+import dataclasses
+
+import pytest
+import torch
+
+from radocc.models import CameraStudent, FusionTeacher, load_config
+from radocc.models.config import GridConfig
+from radocc.ops import VoxelGrid
+from radocc.ops.voxel_pool import frustum_points, warp_volume
+from radocc.data.cameras import nuscenes_rig
+
+SMALL_GRID = GridConfig(lower=(-8.0, -8.0, -1.0), upper=(8.0, 8.0, 2.2), voxel_size=(0.8, 0.8, 0.8))
+
+
+def _small(preset, **student):
+    cfg = load_config(preset)
+    s = dataclasses.replace(cfg.student, image_size=(64, 96), neck_channels=16, context_channels=8,
+                            decoder_channels=8, decoder_blocks=2, **student)
+    t = dataclasses.replace(cfg.teacher, lidar_channels=8, fusion_channels=8)
+    return dataclasses.replace(cfg, grid=SMALL_GRID, student=s, teacher=t)
+
+
+def _inputs(b=1, h=64, w=96, history=0):
+    K, T = nuscenes_rig(h, w)
+    args = dict(images=torch.randn(b, 6, 3, h, w), K=K[None].repeat(b, 1, 1, 1), cam2ego=T[None].repeat(b, 1, 1, 1),
+                img_aug=torch.eye(3).expand(b, 6, 3, 3).clone(), bda=torch.eye(4).expand(b, 4, 4).clone())
+    if history:
+        args["history_images"] = torch.randn(b, history, 6, 3, h, w)
+        args["history_poses"] = torch.eye(4).expand(b, history, 4, 4).clone()
+    return args
+
+
+def _points(n=2000, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    p = torch.rand(n, 5, generator=g) * torch.tensor([16.0, 16.0, 3.0, 255.0, 0.0]) - torch.tensor([8.0, 8.0, 1.0, 0.0, 0.0])
+    return p
+
+
+@pytest.mark.parametrize("preset", ["tiny", "r50", "swinb"])
+def test_every_preset_builds_and_gives_logits_of_the_grid(preset):
+    cfg = _small(preset, history=0)
+    st = CameraStudent(cfg).eval()
+    with torch.no_grad():
+        out = st(**_inputs())
+    X, Y, Z = SMALL_GRID.build().shape
+    assert out["logits"].shape == (1, 18, X, Y, Z) and out["features"].shape[2:] == (X, Y, Z)
+    te = FusionTeacher(cfg).eval()
+    with torch.no_grad():
+        tout = te([_points()], **_inputs())
+    assert tout["logits"].shape == (1, 18, X, Y, Z)
+
+
+@pytest.mark.parametrize("decoder", ["ssc", "bev"])
+def test_gradients_reach_every_trainable_parameter(decoder):
+    cfg = _small("tiny", history=1, decoder=decoder)
+    st = CameraStudent(cfg)
+    out = st(**_inputs(b=2, history=1))
+    (out["logits"].square().mean() + out["depth"].mean()).backward()
+    dead = [n for n, p in st.named_parameters() if p.requires_grad and (p.grad is None or p.grad.abs().sum() == 0)]
+    assert dead == []
+    te = FusionTeacher(cfg)
+    te([_points(seed=1), _points(seed=2)], **_inputs(b=2, history=1))["logits"].square().mean().backward()
+    dead = [n for n, p in te.named_parameters() if p.requires_grad and (p.grad is None or p.grad.abs().sum() == 0)]
+    assert dead == []
+    lidar_only = FusionTeacher(dataclasses.replace(cfg, teacher=dataclasses.replace(cfg.teacher, use_camera=False)))
+    assert lidar_only([_points()])["logits"].shape[1] == 18
+
+
+def test_student_forward_never_touches_lidar():
+    cfg = _small("tiny")
+    st = CameraStudent(cfg).eval()
+
+    class NoLidar(dict):
+        def __getitem__(self, k):
+            if k in ("points", "lidarseg_points"):
+                raise AssertionError("the student read LiDAR")
+            return super().__getitem__(k)
+
+    batch = NoLidar(_inputs(), points=[_points()])
+    with torch.no_grad():
+        st(**{k: batch[k] for k in ("images", "K", "cam2ego", "img_aug", "bda")})
+    import inspect
+
+    assert "points" not in inspect.signature(CameraStudent.forward).parameters
+
+
+def test_history_changes_the_output_and_zero_motion_warps_to_itself():
+    cfg = _small("tiny", history=2)
+    torch.manual_seed(0)
+    st = CameraStudent(cfg).eval()
+    a = _inputs(history=2)
+    with torch.no_grad():
+        o1 = st(**a)["logits"]
+        b = dict(a, history_images=a["history_images"] * 0.0 + torch.randn_like(a["history_images"]))
+        o2 = st(**b)["logits"]
+    assert (o1 - o2).abs().max() > 1e-4
+    grid = VoxelGrid.from_shape((6, 5, 4), (-1.5, -1.0, -1.0), 0.5)
+    vol = torch.randn(2, 3, 6, 5, 4)
+    assert torch.allclose(warp_volume(vol, torch.eye(4).expand(2, 4, 4), grid), vol, atol=1e-6)
+    # a 1-voxel shift in x moves the content by one voxel
+    T = torch.eye(4)
+    T[0, 3] = 0.5
+    shifted = warp_volume(vol, T[None].expand(2, 4, 4), grid)
+    assert torch.allclose(shifted[:, :, 1:], vol[:, :, :-1], atol=1e-5)
+
+
+def test_frustum_points_lie_on_the_pixel_rays_at_their_depth():
+    K, T = nuscenes_rig(64, 96)
+    pts = frustum_points(K[None], T[None], torch.eye(3).expand(1, 6, 3, 3), torch.eye(4)[None], (4, 6), (64, 96),
+                         torch.tensor([2.0, 10.0]))
+    # camera-frame z of every point equals its bin's depth
+    e2c = torch.linalg.inv(T)
+    pc = torch.einsum("nij,ndhwj->ndhwi", e2c[:, :3, :3], pts[0]) + e2c[:, None, None, None, :3, 3]
+    assert torch.allclose(pc[:, 0, ..., 2], torch.tensor(2.0), atol=1e-4)
+    assert torch.allclose(pc[:, 1, ..., 2], torch.tensor(10.0), atol=1e-4)
+
+
+def test_configs_refuse_unknown_and_mistyped_fields(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[student]\nbackbon = "resnet18"\n')
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \['backbon'\]"):
+        load_config(bad)
+    bad.write_text('[student]\nhistory = "three"\n')
+    with pytest.raises(ValueError, match="history: expected an integer"):
+        load_config(bad)
+    bad.write_text('[grid]\nvoxel_size = [0.4, 0.4]\n')
+    with pytest.raises(ValueError, match="voxel_size: expected a list of 3"):
+        load_config(bad)
+    with pytest.raises(FileNotFoundError):
+        load_config(tmp_path / "none.toml")
+    with pytest.raises(FileNotFoundError, match="weights not found"):
+        CameraStudent(dataclasses.replace(_small("tiny"), student=dataclasses.replace(_small("tiny").student, backbone_weights="/nope.pth")))
+
+
+def test_onnx_export_equals_pytorch(tmp_path):
+    import numpy as np
+    import onnxruntime as ort
+
+    from radocc.models.export import export_student
+
+    cfg = _small("tiny")
+    torch.manual_seed(0)
+    st = CameraStudent(cfg).eval()
+    K, T = nuscenes_rig(64, 96)
+    path = export_student(st, K, T, tmp_path / "student.onnx")
+    x = torch.randn(1, 6, 3, 64, 96)
+    with torch.no_grad():
+        ref = st(x, K[None], T[None], torch.eye(3).expand(1, 6, 3, 3), torch.eye(4)[None])["logits"].numpy()
+    out = ort.InferenceSession(str(path)).run(None, {"images": x.numpy()})[0]
+    assert np.abs(out - ref).max() < 1e-4
+    # the exported graph has no LiDAR or teacher input
+    import onnx
+
+    assert [i.name for i in onnx.load(str(path)).graph.input] == ["images"]
