@@ -17,6 +17,7 @@ def main(argv: list[str] | None = None) -> int:
     from radocc.commands import render as render_cmd
     from radocc.commands import segments as segments_cmd
     from radocc.commands import synth as synth_cmd
+    from radocc.commands import train as train_cmd
 
     export_cmd.add_parser(sub)
     prepare_cmd.add_parser(sub)
@@ -24,6 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     render_cmd.add_parser(sub)
     segments_cmd.add_parser(sub)
     synth_cmd.add_parser(sub)
+    train_cmd.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

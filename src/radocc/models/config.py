@@ -69,14 +69,65 @@ class TeacherConfig:
 
 
 @dataclass
+class TrainConfig:
+    """Training and evaluation (paper supp.: AdamW 1e-4, wd 1e-2, grad clip, warm-up, step decay)."""
+
+    lr: float = 1e-4
+    """AdamW learning rate."""
+    weight_decay: float = 1e-2
+    """AdamW weight decay."""
+    grad_clip: float = 5.0
+    """Gradient-norm clip."""
+    warmup_iters: int = 200
+    """Linear warm-up length (iterations)."""
+    warmup_ratio: float = 0.001
+    """Warm-up start as a fraction of lr."""
+    schedule: str = "step"
+    """``step`` (x0.1 at ``step_at`` of the run) or ``cyclic`` (lr -> 10 lr over 40%, then -> 0)."""
+    step_at: float = 0.8
+    """Fraction of the run where the step decay happens."""
+    max_steps: int = 1000
+    """Training iterations."""
+    batch_size: int = 1
+    """Samples per step and process."""
+    workers: int = 2
+    """DataLoader workers."""
+    loss_mask: str = "camera"
+    """Voxels the occupancy loss counts: ``camera``, ``lidar`` or ``none`` (all)."""
+    eval_mask: str = "camera"
+    """Voxels the evaluation counts: ``camera``, ``lidar`` or ``none``."""
+    class_balance: bool = False
+    """Weight the cross-entropy by inverse log class frequency."""
+    num_rays: int = 4096
+    """Rays per distillation step."""
+    lambda_rdc: float = 100.0
+    """RDC weight (0 = off)."""
+    lambda_sad: float = 10.0
+    """SAD weight (0 = off)."""
+    lambda_kl: float = 10.0
+    """Rendered-semantics KL weight (0 = off)."""
+    lambda_prob_kd: float = 0.0
+    """Hinton KD on voxel probabilities (baseline distiller)."""
+    lambda_feature_kd: float = 0.0
+    """Feature MSE (baseline distiller)."""
+    lambda_silog: float = 0.0
+    """RDC(-): SILog on rendered depth."""
+    segments: str = "instance"
+    """Segments for SAD: ``instance`` or a folder of ``radocc segments`` maps."""
+    seed: int = 0
+    """Seed of everything random."""
+
+
+@dataclass
 class ModelConfig:
-    """A preset: grid, student, teacher."""
+    """A preset: grid, student, teacher, training."""
 
     name: str = "custom"
     """Preset name."""
     grid: GridConfig = field(default_factory=GridConfig)
     student: StudentConfig = field(default_factory=StudentConfig)
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
 
 
 def _build(cls, data: dict, where: str):
@@ -89,7 +140,7 @@ def _build(cls, data: dict, where: str):
     kwargs = {}
     for name, value in data.items():
         f = fields[name]
-        sub = {"grid": GridConfig, "student": StudentConfig, "teacher": TeacherConfig}.get(name) if cls is ModelConfig else None
+        sub = {"grid": GridConfig, "student": StudentConfig, "teacher": TeacherConfig, "train": TrainConfig}.get(name) if cls is ModelConfig else None
         if sub is not None:
             kwargs[name] = _build(sub, value, f"{where}.{name}")
             continue
@@ -102,8 +153,10 @@ def _build(cls, data: dict, where: str):
             raise ValueError(f"{where}.{name}: expected true/false, got {value!r}")
         elif isinstance(default, int) and not isinstance(default, bool) and (not isinstance(value, int) or isinstance(value, bool)):
             raise ValueError(f"{where}.{name}: expected an integer, got {value!r}")
-        elif isinstance(default, float) and not isinstance(value, (int, float)):
+        elif isinstance(default, float) and (not isinstance(value, (int, float)) or isinstance(value, bool)):
             raise ValueError(f"{where}.{name}: expected a number, got {value!r}")
+        elif isinstance(default, float):
+            value = float(value)
         kwargs[name] = value
     return cls(**kwargs)
 

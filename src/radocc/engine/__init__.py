@@ -1,0 +1,1 @@
+"""Training (Lightning) and evaluation (torch.distributed), two-stage: teacher, then students."""

@@ -1,0 +1,130 @@
+"""Lightning module for the three training runs: ``teacher``, ``baseline`` student, ``distill`` student."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from radocc.classes import FREE
+from radocc.distill import RenderedDistillation, feature_kd_loss, prob_kd_loss
+from radocc.models import CameraStudent, FusionTeacher, ModelConfig
+
+STAGES = ("teacher", "baseline", "distill")
+CAMERA_KEYS = ("images", "K", "cam2ego", "img_aug", "bda")
+
+
+def camera_inputs(batch: dict) -> dict:
+    out = {k: batch[k] for k in CAMERA_KEYS}
+    if "history_images" in batch:
+        out["history_images"], out["history_poses"] = batch["history_images"], batch["history_poses"]
+    return out
+
+
+def select_mask(batch: dict, which: str) -> Tensor | None:
+    if which == "camera":
+        return batch["mask_camera"]
+    if which == "lidar":
+        return batch["mask_lidar"]
+    if which == "none":
+        return None
+    raise ValueError(f"mask must be 'camera', 'lidar' or 'none', got {which!r}")
+
+
+def occupancy_loss(logits: Tensor, labels: Tensor, mask: Tensor | None, weight: Tensor | None = None) -> Tensor:
+    """BEVDet's occupancy loss: cross-entropy over the voxels inside ``mask``."""
+    ce = F.cross_entropy(logits, labels, weight=weight, reduction="none")
+    if mask is None:
+        return ce.mean()
+    m = mask.to(ce.dtype)
+    return (ce * m).sum() / m.sum().clamp(min=1.0)
+
+
+def lr_factor(step: int, cfg) -> float:
+    """Warm-up from ``warmup_ratio`` over ``warmup_iters``, then step decay or the cyclic policy."""
+    if cfg.schedule == "cyclic":
+        frac = step / max(1, cfg.max_steps)
+        return 1.0 + 9.0 * frac / 0.4 if frac < 0.4 else max(0.0, 10.0 * (1 - (frac - 0.4) / 0.6))
+    warm = cfg.warmup_ratio + (1 - cfg.warmup_ratio) * min(1.0, step / max(1, cfg.warmup_iters))
+    return warm * (0.1 if step >= cfg.step_at * cfg.max_steps else 1.0)
+
+
+class OccupancyModule(L.LightningModule):
+    """``stage="teacher"`` trains the teacher; ``"baseline"`` the student alone; ``"distill"`` the
+    student with the frozen teacher (eval mode, no_grad, not in the optimizer) and the losses the
+    config switches on."""
+
+    def __init__(self, cfg: ModelConfig, stage: str, teacher: FusionTeacher | None = None) -> None:
+        super().__init__()
+        if stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
+        self.cfg, self.stage = cfg, stage
+        self.save_hyperparameters({"config": dataclasses.asdict(cfg), "stage": stage})
+        self.model = FusionTeacher(cfg) if stage == "teacher" else CameraStudent(cfg)
+        self.frozen_teacher = None
+        if stage == "distill":
+            if teacher is None:
+                raise ValueError("stage 'distill' needs a trained teacher (--teacher CKPT)")
+            teacher.eval()
+            for p in teacher.parameters():
+                p.requires_grad_(False)
+            self.__dict__["frozen_teacher"] = teacher  # not a submodule: never in the optimizer or the checkpoint
+            t = cfg.train
+            self.distill = RenderedDistillation(cfg.grid.build(), num_rays=t.num_rays, lambda_rdc=t.lambda_rdc,
+                                                lambda_sad=t.lambda_sad, lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog)
+
+    def forward(self, batch: dict) -> dict:
+        if self.stage == "teacher":
+            return self.model(batch["points"], **camera_inputs(batch))
+        return self.model(**camera_inputs(batch))
+
+    def training_step(self, batch: dict, batch_idx: int) -> Tensor:
+        t = self.cfg.train
+        out = self(batch)
+        losses = {"loss_occ": occupancy_loss(out["logits"], batch["semantics"], select_mask(batch, t.loss_mask))}
+        if self.stage == "distill":
+            teacher = self.frozen_teacher.to(self.device).eval()
+            with torch.no_grad():
+                tout = teacher(batch["points"], **camera_inputs(batch))
+            b = batch["images"]
+            losses.update(self.distill(tout["logits"], out["logits"], batch["K"], batch["cam2ego"], tuple(b.shape[-2:]),
+                                       batch["img_aug"], batch["bda"], segments=batch.get("segments")))
+            if t.lambda_prob_kd > 0:
+                losses["loss_prob_kd"] = t.lambda_prob_kd * prob_kd_loss(tout["logits"], out["logits"])
+            if t.lambda_feature_kd > 0:
+                f_t, f_s = tout["features"], out["features"]
+                if f_t.shape[1] != f_s.shape[1]:
+                    f_t = f_t[:, : f_s.shape[1]]  # the teacher's fused features are at least as wide
+                losses["loss_feature_kd"] = t.lambda_feature_kd * feature_kd_loss(f_t, f_s)
+        loss = sum(losses.values())
+        for k, v in losses.items():
+            self.log(f"train/{k}", v.detach(), prog_bar=k == "loss_occ", batch_size=b_size(batch))
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=b_size(batch))
+        return loss
+
+    def configure_optimizers(self):
+        t = self.cfg.train
+        opt = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=t.lr, weight_decay=t.weight_decay)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, t))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def b_size(batch: dict) -> int:
+    return int(batch["images"].shape[0])
+
+
+def predict_logits(model: torch.nn.Module, stage: str, batch: dict) -> Tensor:
+    """(B, C+1, X, Y, Z) logits of a teacher (stage "teacher") or a student."""
+    with torch.no_grad():
+        out = model(batch["points"], **camera_inputs(batch)) if stage == "teacher" else model(**camera_inputs(batch))
+    return out["logits"]
+
+
+def predict_at_points(logits: Tensor, points: Tensor, grid) -> Tensor:
+    """Lidarseg prediction (1..16) of each point: the most likely of the 16 evaluation classes
+    (Occ3D 1..16) in the voxel the point falls in. logits (C+1, X, Y, Z), points (P, 3)."""
+    idx, _ = grid.voxel_index(points)
+    return logits[1:17, idx[:, 0], idx[:, 1], idx[:, 2]].argmax(0) + 1

@@ -1,0 +1,121 @@
+"""Two-stage training on the tiny synthetic world (nerfstudio-style: every method trains a few steps)
+and evaluation, one process vs two (torch.distributed, gloo)."""
+import dataclasses
+
+import pytest
+import torch
+
+from radocc.data.index import build_index
+from radocc.data.synth import VERSION, synthesize
+from radocc.engine.module import OccupancyModule, lr_factor
+from radocc.engine.run import evaluate, evaluate_distributed, load_checkpoint, results_table, train
+from radocc.models import load_config
+from radocc.models.config import GridConfig
+
+
+def _cfg():
+    cfg = load_config("tiny")
+    s = dataclasses.replace(cfg.student, image_size=(32, 88), neck_channels=16, context_channels=8, decoder_channels=8,
+                            decoder_blocks=2, backbone="resnet18")
+    t = dataclasses.replace(cfg.teacher, lidar_channels=8, fusion_channels=8)
+    tr = dataclasses.replace(cfg.train, workers=0, num_rays=512, warmup_iters=2, lr=2e-3, max_steps=8)
+    return dataclasses.replace(cfg, student=s, teacher=t, train=tr)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("engine_world")
+    synthesize(root, scenes=2, frames=2, seed=11, progress=False)
+    build_index(root, VERSION, out=root / "index.json", progress=False)
+    return root
+
+
+def _losses(run_dir):
+    import csv
+
+    rows = list(csv.DictReader(open(next(run_dir.rglob("metrics.csv")))))
+    return [float(r["train/loss_occ"]) for r in rows if r.get("train/loss_occ")]
+
+
+@pytest.mark.slow
+def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_path):
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=8))
+    index = str(world / "index.json")
+    t_ckpt = train(cfg, index, "teacher", tmp_path / "teacher", progress=False)
+    b_ckpt = train(cfg, index, "baseline", tmp_path / "baseline", progress=False)
+    d_ckpt = train(cfg, index, "distill", tmp_path / "distill", teacher_ckpt=str(t_ckpt), progress=False)
+    for run in ("teacher", "baseline", "distill"):
+        ckpt_cfg, stage, state = load_checkpoint(tmp_path / run / "last.ckpt")
+        assert ckpt_cfg == cfg and stage == run and state
+    # the distilled student's checkpoint holds no teacher weights
+    assert not any(k.startswith("frozen_teacher") for k in torch.load(d_ckpt, weights_only=True)["state_dict"])
+    rows = {name: evaluate(p, index, "val", progress=False) for name, p in
+            (("baseline", b_ckpt), ("RadOcc", d_ckpt), ("teacher", t_ckpt))}
+    for r in rows.values():
+        assert 0.0 <= r["miou"] <= 100.0 and r["eval_mask"] == "camera" and r["voxels"] > 0
+    table = results_table(rows)
+    assert "mask_camera" in table and "| RadOcc |" in table and table.count("\n") >= 5
+
+
+def test_loss_falls_when_each_stage_fits_one_batch(world):
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.engine.run import data_config
+
+    cfg = _cfg()
+    ds = OccDataset(str(world / "index.json"), "train", data_config(cfg, "distill", segments=True), train=False)
+    batch = collate([ds[0]])
+    teacher_module = OccupancyModule(cfg, "teacher")
+    for stage in ("teacher", "baseline", "distill"):
+        torch.manual_seed(0)
+        m = OccupancyModule(cfg, stage, teacher=teacher_module.model if stage == "distill" else None)
+        opt = torch.optim.AdamW([p for p in m.model.parameters() if p.requires_grad], lr=2e-3)
+        first = last = None
+        for step in range(6):
+            loss = m.training_step(batch, step)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            first = loss.item() if first is None else first
+            last = loss.item()
+        assert last < first, (stage, first, last)
+        if stage == "distill":
+            assert all(p.grad is None for p in teacher_module.model.parameters())
+            assert not teacher_module.model.training
+
+
+def test_two_process_evaluation_equals_one_process(world, tmp_path):
+    cfg = _cfg()
+    index = str(world / "index.json")
+    ckpt = train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=2)), index, "teacher",
+                 tmp_path / "t", progress=False)
+    one = evaluate(str(ckpt), index, "train", progress=False)
+    two = evaluate_distributed(str(ckpt), index, "train", world=2)
+    import math
+
+    same = lambda a, b: a == b or (math.isnan(a) and math.isnan(b))  # noqa: E731
+    assert two["voxels"] == one["voxels"] and same(two["miou"], one["miou"])
+    assert two["iou"].keys() == one["iou"].keys() and all(same(two["iou"][k], one["iou"][k]) for k in one["iou"])
+    assert two["lidarseg_miou"] == one["lidarseg_miou"]
+
+
+def test_learning_rate_recipe():
+    t = _cfg().train
+    t = dataclasses.replace(t, warmup_iters=200, warmup_ratio=0.001, max_steps=1000, step_at=0.8)
+    assert lr_factor(0, t) == pytest.approx(0.001) and lr_factor(100, t) == pytest.approx(0.5005)
+    assert lr_factor(500, t) == 1.0 and lr_factor(900, t) == pytest.approx(0.1)
+    c = dataclasses.replace(t, schedule="cyclic")
+    assert lr_factor(400, c) == pytest.approx(10.0) and lr_factor(1000, c) == pytest.approx(0.0)
+
+
+class NeedsUnpickling:
+    """Any non-tensor class: loading it would run arbitrary unpickling code."""
+
+
+def test_checkpoints_that_need_unpickling_are_refused(tmp_path):
+    bad = tmp_path / "evil.ckpt"
+    torch.save({"obj": NeedsUnpickling()}, bad)
+    with pytest.raises(ValueError, match="weights_only"):
+        load_checkpoint(bad)
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "none.ckpt")
