@@ -182,7 +182,7 @@ def test_class_frequencies_look_like_a_street(world):
 
 @pytest.mark.slow
 def test_occ3d_preset_matches_the_real_label_file_format(occ3d_sample, tmp_path):
-    synthesize(tmp_path, scenes=1, frames=1, seed=0, preset="occ3d", progress=False)
+    synthesize(tmp_path, scenes=1, frames=1, seed=0, preset="occ3d", image=(36, 64), lidar_azimuths=180, progress=False)
     files = list((tmp_path / "gts").rglob("labels.npz"))
     assert len(files) == 1
     with np.load(files[0]) as ours:

@@ -109,9 +109,22 @@ class BEVDecoder(nn.Module):
         return y.view(b, self.num_classes, Z, X, Y).permute(0, 1, 3, 4, 2).contiguous()
 
 
+def _prior_bias(conv: nn.Module, num_classes: int, height: int, free_prior: float = 0.9) -> None:
+    """Start with p(free) = ``free_prior`` everywhere (most voxels are free), so an untrained model
+    is mostly transparent when rendered and the cross-entropy starts near the data's prior."""
+    with torch.no_grad():
+        b = torch.zeros(num_classes)
+        b[-1] = float(torch.log(torch.tensor(free_prior / (1 - free_prior) * (num_classes - 1))))
+        conv.bias.copy_(b.repeat_interleave(height) if height > 1 else b)
+
+
 def build_decoder(kind: str, in_channels: int, channels: int, blocks: int, num_classes: int, height: int) -> nn.Module:
     if kind == "ssc":
-        return SSCDecoder(in_channels, channels, blocks, num_classes)
+        dec = SSCDecoder(in_channels, channels, blocks, num_classes)
+        _prior_bias(dec.head, num_classes, 1)
+        return dec
     if kind == "bev":
-        return BEVDecoder(in_channels, channels, blocks, num_classes, height)
+        dec = BEVDecoder(in_channels, channels, blocks, num_classes, height)
+        _prior_bias(dec.head, num_classes, height)
+        return dec
     raise ValueError(f"decoder must be 'ssc' or 'bev', got {kind!r}")
