@@ -13,11 +13,14 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
-# Until `radocc demo` exists (issue [demo]), the main job is the renderer benchmark.
+# The main job: the paper's experiment on the embedded synthetic world (about 20 minutes on 2 cores).
 demo: $(VENV)/.installed
+	$(VENV)/bin/radocc demo --out outputs/demo
+
+# The renderer benchmark (about 3 minutes, 6 GB for the naive baseline).
+bench: $(VENV)/.installed
 	$(PY) benchmarks/render.py --json benchmarks/results/render.json
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
-bench: demo

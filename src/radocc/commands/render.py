@@ -10,27 +10,8 @@ import torch.nn.functional as F
 
 from radocc.classes import FREE, NUM_CLASSES
 from radocc.data.cameras import CAMERA_NAMES, nuscenes_rig
+from radocc.data.io import load_labels
 from radocc.ops import Rays, VoxelGrid, density_from_labels, generate_rays, render_volume
-
-
-def load_occ3d_labels(path: str | Path) -> dict[str, np.ndarray]:
-    """Read an Occ3D ``labels.npz`` (semantics, mask_lidar, mask_camera; uint8 (200, 200, 16))."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
-    try:
-        with np.load(path) as data:
-            out = {k: data[k] for k in data.files}
-    except Exception as err:  # zipfile.BadZipFile, EOFError, ValueError ...
-        raise ValueError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from err
-    if "semantics" not in out:
-        raise ValueError(f"{path}: missing key 'semantics' (has {sorted(out)})")
-    sem = out["semantics"]
-    if sem.ndim != 3:
-        raise ValueError(f"{path}: 'semantics' must be (X, Y, Z), got shape {sem.shape}")
-    if sem.max(initial=0) > FREE:
-        raise ValueError(f"{path}: 'semantics' has label {int(sem.max())}, expected 0..{FREE}")
-    return out
 
 
 def render_labels(
@@ -55,10 +36,8 @@ def render_labels(
 def run(args: argparse.Namespace) -> int:
     from radocc.vis.figures import camera_grid_figure
 
-    data = load_occ3d_labels(args.labels)
     grid = VoxelGrid.occ3d()
-    if tuple(data["semantics"].shape) != grid.shape:
-        raise ValueError(f"{args.labels}: semantics shape {data['semantics'].shape} is not the Occ3D grid {grid.shape}")
+    data = load_labels(args.labels, grid.shape)
     depth, cls = render_labels(data["semantics"], grid, args.height, args.width, args.camera_height)
     out = Path(args.out)
     camera_grid_figure(depth, cls, CAMERA_NAMES, out, title=f"{args.labels}: rendered depth and class")

@@ -39,12 +39,28 @@ def iou_from_confusion(conf: Tensor) -> Tensor:
     return torch.where(denom > 0, tp / denom.clamp(min=1), torch.full_like(tp, float("nan")))
 
 
-class OccupancyMetric:
+class _ConfusionMetric:
+    """A confusion matrix that can be summed over torch.distributed processes."""
+
+    def __init__(self, num_classes: int) -> None:
+        self.confusion = torch.zeros(num_classes, num_classes, dtype=torch.long)
+
+    def all_reduce(self) -> None:
+        """Sum the confusion matrices of all processes (no-op without torch.distributed)."""
+        import torch.distributed as dist
+
+        if dist.is_available() and dist.is_initialized():
+            c = self.confusion.clone()
+            dist.all_reduce(c)
+            self.confusion = c
+
+
+class OccupancyMetric(_ConfusionMetric):
     """Occ3D dense mIoU over a split (``update`` per batch, ``compute`` at the end)."""
 
     def __init__(self, num_classes: int = NUM_CLASSES, free_index: int = FREE) -> None:
+        super().__init__(num_classes)
         self.num_classes, self.free_index = num_classes, free_index
-        self.confusion = torch.zeros(num_classes, num_classes, dtype=torch.long)
 
     def update(self, pred: Tensor, gt: Tensor, mask: Tensor | None = None) -> None:
         """pred, gt: (B, X, Y, Z) labels; mask: (B, X, Y, Z) bool voxels to count (e.g. mask_camera)."""
@@ -54,15 +70,6 @@ class OccupancyMetric:
             pred, gt = pred[mask.bool()], gt[mask.bool()]
         self.confusion += confusion_matrix(pred.cpu(), gt.cpu(), self.num_classes)
 
-    def all_reduce(self) -> None:
-        """Sum the confusion matrices of all processes (torch.distributed)."""
-        import torch.distributed as dist
-
-        if dist.is_available() and dist.is_initialized():
-            c = self.confusion.clone()
-            dist.all_reduce(c)
-            self.confusion = c
-
     def compute(self) -> dict:
         iou = iou_from_confusion(self.confusion)
         keep = [c for c in range(self.num_classes) if c != self.free_index]
@@ -71,13 +78,13 @@ class OccupancyMetric:
                 "voxels": int(self.confusion.sum())}
 
 
-class LidarSegMetric:
+class LidarSegMetric(_ConfusionMetric):
     """nuScenes-lidarseg mIoU over the 16 classes, computed as nuscenes-devkit's ConfusionMatrix does:
     the ignore class (0) has its row and column zeroed, IoU = TP / union (NaN when the union is
     empty), mIoU = NaN-mean over classes 1..16."""
 
     def __init__(self) -> None:
-        self.confusion = torch.zeros(17, 17, dtype=torch.long)
+        super().__init__(17)
 
     def update(self, pred: Tensor, gt: Tensor) -> None:
         """pred, gt: (P,) lidarseg labels 0..16 of the points of one or more samples."""
@@ -85,14 +92,6 @@ class LidarSegMetric:
         conf[0, :] = 0
         conf[:, 0] = 0
         self.confusion += conf
-
-    def all_reduce(self) -> None:
-        import torch.distributed as dist
-
-        if dist.is_available() and dist.is_initialized():
-            c = self.confusion.clone()
-            dist.all_reduce(c)
-            self.confusion = c
 
     def compute(self) -> dict:
         iou = iou_from_confusion(self.confusion)[1:]

@@ -96,8 +96,6 @@ class TrainConfig:
     """Voxels the occupancy loss counts: ``camera``, ``lidar`` or ``none`` (all)."""
     eval_mask: str = "camera"
     """Voxels the evaluation counts: ``camera``, ``lidar`` or ``none``."""
-    class_balance: bool = False
-    """Weight the cross-entropy by inverse log class frequency."""
     num_rays: int = 4096
     """Rays per distillation step."""
     lambda_rdc: float = 100.0
