@@ -284,6 +284,7 @@ def synthesize(out: str | Path, scenes: int = 8, frames: int = 8, seed: int = 0,
                            "last_sample_token": sample_toks[-1], "name": scene_name,
                            "description": f"synthetic scene {si} (seed {seed})"})
         ann_by_inst: dict[int, list[str]] = {}
+        ann_row: dict[str, int] = {}  # annotation token -> its row, to link prev/next
         inst_prim = {world.prims[i].instance: world.prims[i] for i in world.things}
         for f in range(frames):
             t0 = time.perf_counter()
@@ -376,7 +377,8 @@ def synthesize(out: str | Path, scenes: int = 8, frames: int = 8, seed: int = 0,
                     "rotation": yaw_quaternion(p.yaw), "prev": lst[-1] if lst else "", "next": "",
                     "num_lidar_pts": npts, "num_radar_pts": 0})
                 if lst:
-                    T["sample_annotation"][-2 if False else _index_of(T["sample_annotation"], lst[-1])]["next"] = atok
+                    T["sample_annotation"][ann_row[lst[-1]]]["next"] = atok
+                ann_row[atok] = len(T["sample_annotation"]) - 1
                 lst.append(atok)
             # Occ3D ground truth in the ego frame
             pts_ego = pts_l.astype(np.float64) @ l2e[:3, :3].T + l2e[:3, 3]
@@ -405,13 +407,6 @@ def synthesize(out: str | Path, scenes: int = 8, frames: int = 8, seed: int = 0,
                "seconds_per_frame": float(np.mean(frame_seconds)), "class_frequency": dict(zip(OCC3D_CLASSES, freq.tolist()))}
     (out / "synth_summary.json").write_text(json.dumps(summary, indent=1))
     return summary
-
-
-def _index_of(rows: list[dict], tok: str) -> int:
-    for i in range(len(rows) - 1, -1, -1):
-        if rows[i]["token"] == tok:
-            return i
-    raise KeyError(tok)
 
 
 def frame_figure(root: str | Path, out: str | Path, sample_index: int = 0, preset: str = "mini") -> Path:

@@ -8,7 +8,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from radocc.data.synth.world import Primitive, World
+from radocc.classes import OCC3D_CLASSES
+from radocc.data.synth.world import ALBEDO, Primitive, World
+
+_GROUND_ALBEDO = torch.tensor([ALBEDO.get(n, (0.5, 0.5, 0.5)) for n in OCC3D_CLASSES], dtype=torch.float64)
 
 
 @dataclass
@@ -84,11 +87,7 @@ def cast(world: World, prims: PrimTable, origins: Tensor, dirs: Tensor, chunk: i
             pg = o[hit] + tg[hit, None] * d[hit]
             gcls = torch.from_numpy(world.ground_class(pg[:, :2].numpy()).astype(np.int64))
             best_cls[hit] = gcls
-            from radocc.data.synth.world import ALBEDO
-            from radocc.classes import OCC3D_CLASSES
-
-            table = torch.tensor([ALBEDO.get(n, (0.5, 0.5, 0.5)) for n in OCC3D_CLASSES], dtype=torch.float64)
-            best_alb[hit] = table[gcls]
+            best_alb[hit] = _GROUND_ALBEDO[gcls]
         if prims.box_c.shape[0]:
             bc, cs, sn = prims.box_c, prims.box_cos, prims.box_sin
             c_local = torch.stack([cs * bc[:, 0] + sn * bc[:, 1], -sn * bc[:, 0] + cs * bc[:, 1], bc[:, 2]], -1)
