@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import ctypes
+import json
 import os
 import threading
 import time
+from pathlib import Path
 
 _PAGE = os.sysconf("SC_PAGE_SIZE")
 
@@ -47,3 +49,11 @@ class PeakMemory:
     @property
     def peak_bytes(self) -> int:
         return self.peak - self.base
+
+
+def report(doc: dict, json_path: str | None) -> None:
+    """Print the benchmark's JSON line and, when asked, write it to a file."""
+    print("\nJSON " + json.dumps(doc))
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(doc, indent=2))

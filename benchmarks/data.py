@@ -9,12 +9,15 @@ Compare with the student's training step time (benchmarks/distill.py prints a st
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import time
 from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import report  # noqa: E402
 
 from radocc.data.dataset import DataConfig, OccDataset, collate
 from radocc.data.synth import PRESETS
@@ -51,10 +54,7 @@ def main(argv=None):
         rows.append({"workers": w, "samples_per_s": n / dt, "seconds_per_sample": dt / n})
         print(f"  workers {w}: {n / dt:6.1f} samples/s ({1000 * dt / n:.1f} ms per sample)")
     doc = {"benchmark": "data", "index": args.index, "results": rows}
-    print("\nJSON " + json.dumps(doc))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(doc, indent=2))
+    report(doc, args.json)
 
 
 if __name__ == "__main__":

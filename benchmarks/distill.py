@@ -11,7 +11,6 @@ Same process; the ratio is distill / step.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -23,6 +22,7 @@ import torch.nn.functional as F
 import torchvision
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import report  # noqa: E402
 
 from radocc.data.cameras import nuscenes_rig  # noqa: E402
 from radocc.distill import RenderedDistillation  # noqa: E402
@@ -131,10 +131,7 @@ def main(argv=None):
         print(f"  {n:7d} {t_total:10.3f} {t_total / t_step:13.1%}")
     doc = {"benchmark": "distill", "grid": GRID.shape, "image": [H, W], "student_step_seconds": t_step,
            "student": name, "results": rows}
-    print("\nJSON " + json.dumps(doc))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(doc, indent=2))
+    report(doc, args.json)
 
 
 if __name__ == "__main__":

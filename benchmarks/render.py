@@ -11,7 +11,6 @@ forward + backward to the logits. Peak memory is resident memory above the level
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 import sys
@@ -22,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import PeakMemory, release_memory  # noqa: E402
+from _common import PeakMemory, release_memory, report  # noqa: E402
 
 from radocc.data.cameras import nuscenes_rig  # noqa: E402
 from radocc.ops import (  # noqa: E402
@@ -156,10 +155,7 @@ def main(argv=None):
               f"grad {e['grad']:.2e}; naive samples outside the box: {100 * row['samples_outside_box_naive']:.0f}%")
     doc = {"benchmark": "render", "grid": grid.shape, "step": args.step, "far": args.far,
            "threads": torch.get_num_threads(), "torch": torch.__version__, "results": results}
-    print("\nJSON " + json.dumps(doc))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(doc, indent=2))
+    report(doc, args.json)
     return doc
 
 

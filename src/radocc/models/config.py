@@ -142,7 +142,7 @@ def _build(cls, data: dict, where: str):
         if sub is not None:
             kwargs[name] = _build(sub, value, f"{where}.{name}")
             continue
-        default = getattr(cls(), name) if name != "name" else ""
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         if isinstance(default, tuple):
             if not isinstance(value, list) or len(value) != len(default):
                 raise ValueError(f"{where}.{name}: expected a list of {len(default)} numbers, got {value!r}")

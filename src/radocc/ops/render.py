@@ -98,6 +98,7 @@ def render_weight_from_density(
     ray_indices: Tensor,
     num_rays: int,
     ray_offsets: Tensor | None = None,
+    ray_counts: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Weights of packed samples from their densities.
 
@@ -106,7 +107,8 @@ def render_weight_from_density(
         sigmas: (S,) density per metre, >= 0.
         ray_indices: (S,) int64, non-decreasing (samples stored ray after ray).
         num_rays: R.
-        ray_offsets: (R,) index of each ray's first sample (computed when None).
+        ray_offsets: (R,) index of each ray's first sample; ray_counts: (R,) samples per ray
+            (both computed when None).
     Returns:
         weights: (S,) w_i = T_i (1 - exp(-sigma_i delta_i)); transmittance: (S,) T_i;
         escaped: (R,) T_{N+1} (1 for a ray with no samples).
@@ -116,7 +118,7 @@ def render_weight_from_density(
     minus its value at each ray's first sample, so no loop over rays and no padding is needed.
     """
     tau = sigmas * (t_ends - t_starts)
-    counts = torch.bincount(ray_indices, minlength=num_rays)
+    counts = torch.bincount(ray_indices, minlength=num_rays) if ray_counts is None else ray_counts
     if ray_offsets is None:
         ray_offsets = torch.cumsum(counts, 0) - counts
     if tau.numel() == 0:
@@ -273,7 +275,7 @@ def render_samples(
     t_starts = samples.t_starts.to(density.dtype)
     t_ends = samples.t_ends.to(density.dtype)
     weights, trans, escaped = render_weight_from_density(
-        t_starts, t_ends, sigmas, samples.ray_indices, r, samples.ray_offsets
+        t_starts, t_ends, sigmas, samples.ray_indices, r, samples.ray_offsets, samples.ray_counts
     )
     if samples.exact:
         delta = t_ends - t_starts
