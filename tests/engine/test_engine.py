@@ -119,3 +119,48 @@ def test_checkpoints_that_need_unpickling_are_refused(tmp_path):
         load_checkpoint(bad)
     with pytest.raises(FileNotFoundError):
         load_checkpoint(tmp_path / "none.ckpt")
+
+
+def test_voxelised_lidarseg_takes_the_majority_class_and_ignores_label_0():
+    from radocc.classes import FREE
+    from radocc.engine.module import voxelise_lidarseg
+    from radocc.ops import VoxelGrid
+
+    grid = VoxelGrid((-2.0, -2.0, -1.0), (2.0, 2.0, 1.0), (1.0, 1.0, 1.0))
+    pts = torch.tensor([[0.5, 0.5, 0.5], [0.6, 0.4, 0.2], [0.9, 0.9, 0.9],  # voxel (2, 2, 1): 4, 4, 11
+                        [-1.5, -1.5, -0.5], [-1.4, -1.5, -0.5],               # voxel (0, 0, 0): 0 (ignored), 7
+                        [-1.2, 1.5, 0.5],                                     # voxel (0, 3, 1): only label 0
+                        [5.0, 0.0, 0.0]])                                     # outside the grid
+    lab = torch.tensor([4, 4, 11, 0, 7, 0, 3])
+    target, mask = voxelise_lidarseg(pts, lab, grid)
+    assert mask.sum() == 2 and target[2, 2, 1] == 4 and target[0, 0, 0] == 7
+    assert not mask[0, 3, 1] and target[0, 3, 1] == FREE
+
+
+def test_sparse_supervision_is_cross_entropy_at_the_point_voxels(world):
+    import torch.nn.functional as F
+
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.engine.module import voxelise_lidarseg
+    from radocc.engine.run import data_config
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, supervision="sparse"))
+    batch = collate([OccDataset(str(world / "index.json"), "train", data_config(cfg, "baseline", False))[0]])
+    torch.manual_seed(0)
+    m = OccupancyModule(cfg, "baseline")
+    loss = m.training_step(batch, 0)
+    target, mask = voxelise_lidarseg(batch["lidarseg_points"][0], batch["lidarseg_labels"][0], cfg.grid.build())
+    logits = m(batch)["logits"][0]
+    ref = F.cross_entropy(logits[:, mask].T, target[mask])
+    assert mask.sum() > 100 and loss.item() == pytest.approx(ref.item(), rel=1e-5)
+
+
+def test_class_balance_weights_favour_rare_classes(world):
+    from radocc.classes import FREE
+    from radocc.engine.run import class_weights
+
+    w = class_weights(str(world / "index.json"), _cfg())
+    assert w.shape == (18,) and w.mean().item() == pytest.approx(1.0, abs=1e-6)
+    assert w[FREE] == w.min()  # free is the commonest class inside mask_camera
+    assert w.max() / w.min() > 1.5

@@ -19,7 +19,7 @@ def run_train(args: argparse.Namespace) -> int:
 def run_eval(args: argparse.Namespace) -> int:
     from radocc.engine.run import evaluate, results_table
 
-    res = evaluate(args.ckpt, args.data, args.split, args.eval_mask)
+    res = evaluate(args.ckpt, args.data, args.split, args.eval_mask, tta=args.tta, rayiou=not args.no_rayiou)
     print(results_table({f"{res['stage']} ({Path(args.ckpt).parent.name})": res}))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
@@ -37,10 +37,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     p.add_argument("--devices", type=int, default=1, help="processes (DDP on CPU via gloo, NCCL on GPUs)")
     p.set_defaults(func=run_train)
-    e = sub.add_parser("eval", help="Occ3D and lidarseg mIoU of a checkpoint")
+    e = sub.add_parser("eval", help="Occ3D mIoU, lidarseg mIoU and RayIoU of a checkpoint")
     e.add_argument("--ckpt", required=True)
     e.add_argument("--data", required=True)
-    e.add_argument("--split", default="val")
+    e.add_argument("--split", default="val", help="a split of the index, or 'all'")
     e.add_argument("--eval-mask", choices=("camera", "lidar", "none"), default=None)
+    e.add_argument("--tta", action="store_true", help="test-time augmentation: image/BEV flips, scales 0.96 and 1.04")
+    e.add_argument("--no-rayiou", action="store_true", help="skip RayIoU (the slowest metric)")
     e.add_argument("--json", default=None)
     e.set_defaults(func=run_eval)

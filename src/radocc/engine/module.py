@@ -43,6 +43,24 @@ def occupancy_loss(logits: Tensor, labels: Tensor, mask: Tensor | None, weight: 
     return (ce * m).sum() / m.sum().clamp(min=1.0)
 
 
+def voxelise_lidarseg(points: Tensor, labels: Tensor, grid) -> tuple[Tensor, Tensor]:
+    """Sparse supervision from one LiDAR sweep: each voxel that holds points takes their majority
+    lidarseg class (1..16 = Occ3D 1..16; label 0 = ignore, never counted).
+
+    Args:
+        points: (P, 3) ego frame (BEV-augmented like the volume); labels: (P,) int 0..16.
+    Returns:
+        target: (X, Y, Z) int64 Occ3D labels (FREE where unsupervised); mask: (X, Y, Z) bool, supervised voxels.
+    """
+    idx, inside = grid.voxel_index(points)
+    keep = inside & (labels > 0)
+    flat = grid.flat_index(idx[keep])
+    votes = torch.bincount(flat * 17 + labels[keep].long(), minlength=grid.num_voxels * 17).view(grid.num_voxels, 17)
+    mask = votes.sum(1) > 0
+    target = torch.where(mask, votes.argmax(1), torch.full_like(mask, FREE, dtype=torch.long))
+    return target.view(grid.shape), mask.view(grid.shape)
+
+
 def lr_factor(step: int, cfg) -> float:
     """Warm-up from ``warmup_ratio`` over ``warmup_iters``, then step decay or the cyclic policy."""
     if cfg.schedule == "cyclic":
@@ -57,7 +75,8 @@ class OccupancyModule(L.LightningModule):
     student with the frozen teacher (eval mode, no_grad, not in the optimizer) and the losses the
     config switches on."""
 
-    def __init__(self, cfg: ModelConfig, stage: str, teacher: FusionTeacher | None = None) -> None:
+    def __init__(self, cfg: ModelConfig, stage: str, teacher: FusionTeacher | None = None,
+                 class_weight: Tensor | None = None) -> None:
         super().__init__()
         if stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
@@ -65,6 +84,9 @@ class OccupancyModule(L.LightningModule):
         self.save_hyperparameters({"config": dataclasses.asdict(cfg), "stage": stage})
         self.model = FusionTeacher(cfg) if stage == "teacher" else CameraStudent(cfg)
         self.frozen_teacher = None
+        self.register_buffer("class_weight", class_weight if class_weight is not None else torch.ones(cfg.student.num_classes))
+        self.use_class_weight = class_weight is not None
+        self.bad_steps = 0
         if stage == "distill":
             if teacher is None:
                 raise ValueError("stage 'distill' needs a trained teacher (--teacher CKPT)")
@@ -84,14 +106,23 @@ class OccupancyModule(L.LightningModule):
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         t = self.cfg.train
         out = self(batch)
-        losses = {"loss_occ": occupancy_loss(out["logits"], batch["semantics"], select_mask(batch, t.loss_mask))}
+        weight = self.class_weight if self.use_class_weight else None
+        if t.supervision == "sparse":
+            grid = self.cfg.grid.build()
+            tm = [voxelise_lidarseg(p.to(self.device), l.to(self.device), grid)
+                  for p, l in zip(batch["lidarseg_points"], batch["lidarseg_labels"])]
+            target, mask = torch.stack([a for a, _ in tm]), torch.stack([m for _, m in tm])
+        else:
+            target, mask = batch["semantics"], select_mask(batch, t.loss_mask)
+        losses = {"loss_occ": occupancy_loss(out["logits"], target, mask, weight)}
         if self.stage == "distill":
             teacher = self.frozen_teacher.to(self.device).eval()
             with torch.no_grad():
                 tout = teacher(batch["points"], **camera_inputs(batch))
             b = batch["images"]
             losses.update(self.distill(tout["logits"], out["logits"], batch["K"], batch["cam2ego"], tuple(b.shape[-2:]),
-                                       batch["img_aug"], batch["bda"], segments=batch.get("segments")))
+                                       batch["img_aug"], batch["bda"], segments=batch.get("segments"),
+                                       generator=torch.Generator().manual_seed(t.seed * 1_000_003 + self.global_step)))
             if t.lambda_prob_kd > 0:
                 losses["loss_prob_kd"] = t.lambda_prob_kd * prob_kd_loss(tout["logits"], out["logits"])
             if t.lambda_feature_kd > 0:
@@ -100,6 +131,17 @@ class OccupancyModule(L.LightningModule):
                     f_t = f_t[:, : f_s.shape[1]]  # the teacher's fused features are at least as wide
                 losses["loss_feature_kd"] = t.lambda_feature_kd * feature_kd_loss(f_t, f_s)
         loss = sum(losses.values())
+        if not torch.isfinite(loss):
+            self.bad_steps += 1
+            bad = {k: float(v) for k, v in losses.items() if not torch.isfinite(v)}
+            for logger in self.loggers:  # written now, whatever the logging interval
+                logger.log_metrics({"train/non_finite_steps": float(self.bad_steps)}, step=self.global_step)
+            print(f"step {self.global_step}: non-finite loss {bad}, step skipped "
+                  f"({self.bad_steps} of at most {t.max_bad_steps})", flush=True)
+            if self.bad_steps >= t.max_bad_steps:
+                raise RuntimeError(f"stopping: {self.bad_steps} steps had a non-finite loss (last at step {self.global_step}: "
+                                   f"{bad}); lower the learning rate or check the inputs; the last checkpoint is intact")
+            return None  # Lightning skips backward and the optimizer step
         for k, v in losses.items():
             self.log(f"train/{k}", v.detach(), prog_bar=k == "loss_occ", batch_size=b_size(batch))
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=b_size(batch))

@@ -59,9 +59,89 @@ def build_model(cfg: ModelConfig, stage: str, state: dict | None = None) -> torc
     return model.eval()
 
 
+class StepSampler(torch.utils.data.Sampler):
+    """Sample order as a pure function of (seed, step): epoch e is ``randperm(n)`` seeded by
+    ``seed + e``, epochs are concatenated into one stream, and step s of rank r takes the stream's
+    items ``[(s * world + r) * batch, ... + batch)``. So every process (DDP or not) sees a disjoint
+    share, and a resumed run (``start_step`` = the checkpoint's step) sees exactly what the
+    uninterrupted run would have, from the same step on."""
+
+    def __init__(self, n: int, seed: int, batch_size: int, total_steps: int, start_step: int = 0) -> None:
+        if n == 0:
+            raise ValueError("the training split is empty")
+        self.n, self.seed, self.batch, self.total, self.start = n, seed, batch_size, total_steps, start_step
+        self.step_source = None  # e.g. lambda: trainer.global_step; read when an epoch's iteration starts
+
+    def _world(self) -> tuple[int, int]:
+        import torch.distributed as dist
+
+        if dist.is_available() and dist.is_initialized():
+            return dist.get_rank(), dist.get_world_size()
+        return 0, 1
+
+    def __len__(self) -> int:
+        return max(0, self.total - self.start) * self.batch
+
+    def __iter__(self):
+        rank, world = self._world()
+        perms: dict[int, list[int]] = {}
+        start = self.step_source() if self.step_source is not None else self.start
+        for step in range(start, self.total):
+            for j in range(self.batch):
+                k = (step * world + rank) * self.batch + j
+                e = k // self.n
+                if e not in perms:
+                    perms = {e: torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed + e)).tolist()}
+                yield perms[e][k % self.n]
+
+
+def _atomic_checkpoint_io():
+    """Lightning CheckpointIO that writes ``path.tmp`` then renames it over ``path`` (os.replace is
+    atomic on POSIX), so a kill during a write leaves the previous checkpoint intact."""
+    from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+    class AtomicCheckpointIO(TorchCheckpointIO):
+        def save_checkpoint(self, checkpoint, path, storage_options=None):
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.name + ".tmp")
+            with open(tmp, "wb") as f:
+                torch.save(checkpoint, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+
+    return AtomicCheckpointIO()
+
+
+def class_weights(index: str, cfg: ModelConfig, split: str = "train") -> torch.Tensor:
+    """w_c = 1 / log(n_c + e), n_c = voxels of class c inside the loss mask over ``split``; mean 1."""
+    import math
+
+    from radocc.data.index import load_index
+    from radocc.data.io import load_labels
+
+    idx = load_index(index)
+    counts = torch.zeros(cfg.student.num_classes, dtype=torch.float64)
+    shape = cfg.grid.build().shape
+    for rec in idx["splits"][split]:
+        lab = load_labels(Path(idx["occ3d_root"]) / rec["occ3d"], shape)
+        sem = torch.from_numpy(lab["semantics"]).long()
+        m = {"camera": lab["mask_camera"], "lidar": lab["mask_lidar"]}.get(cfg.train.loss_mask)
+        sem = sem[torch.from_numpy(m).bool()] if m is not None else sem.reshape(-1)
+        counts += torch.bincount(sem, minlength=cfg.student.num_classes).double()
+    w = 1.0 / torch.log(counts + math.e)
+    return (w / w.mean()).float()
+
+
 def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckpt: str | None = None,
-          max_steps: int | None = None, resume: bool = False, devices: int = 1, progress: bool = True) -> Path:
-    """Train one stage; returns the path of the last checkpoint (config inside)."""
+          max_steps: int | None = None, resume: bool = False, devices: int = 1, progress: bool = True,
+          callbacks: list | None = None) -> Path:
+    """Train one stage; returns the path of the last checkpoint (config inside).
+
+    ``resume=True`` continues from ``out/last.ckpt`` (weights, optimizer, schedule, step; the data
+    order and the distillation rays are functions of (seed, step), so the result equals an
+    uninterrupted run's)."""
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
@@ -83,59 +163,98 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
             raise ValueError(f"{teacher_ckpt}: teacher grid/classes {tcfg.grid}/{tcfg.student.num_classes} do not match "
                              f"the student's {cfg.grid}/{cfg.student.num_classes}")
         teacher = build_model(tcfg, "teacher", tstate)
-    module = OccupancyModule(cfg, stage, teacher)
+    module = OccupancyModule(cfg, stage, teacher, class_weight=class_weights(index, cfg) if t.class_balance else None)
     ds = OccDataset(index, "train", data_config(cfg, stage, segments=stage == "distill" and t.lambda_sad > 0), train=True,
                     seed=t.seed)
-    loader = DataLoader(ds, batch_size=t.batch_size, shuffle=True, num_workers=t.workers, collate_fn=collate,
+    last = out / "last.ckpt"
+    start = 0
+    if resume and last.exists():
+        start = int(torch.load(last, map_location="cpu", weights_only=True).get("global_step", 0))
+    sampler = StepSampler(len(ds), t.seed, t.batch_size, t.max_steps, start)
+    loader = DataLoader(ds, batch_size=t.batch_size, sampler=sampler, num_workers=t.workers, collate_fn=collate,
                         persistent_workers=t.workers > 0, drop_last=True)
-    ckpt_cb = ModelCheckpoint(dirpath=out, filename="last", save_last=False, every_n_train_steps=max(1, min(100, t.max_steps)),
+    ckpt_cb = ModelCheckpoint(dirpath=out, filename="last", save_last=False, every_n_train_steps=max(1, min(t.checkpoint_every, t.max_steps)),
                               save_top_k=1, enable_version_counter=False)
     trainer = L.Trainer(max_steps=t.max_steps, accelerator="auto", devices=devices,
-                        strategy="ddp" if devices > 1 else "auto", gradient_clip_val=t.grad_clip, callbacks=[ckpt_cb],
+                        strategy="ddp" if devices > 1 else "auto", gradient_clip_val=t.grad_clip, callbacks=[ckpt_cb, *(callbacks or [])],
                         logger=[CSVLogger(out, name="logs"), TensorBoardLogger(out, name="tb")], enable_progress_bar=progress,
-                        log_every_n_steps=10, enable_model_summary=False, num_sanity_val_steps=0, deterministic=False)
-    last = out / "last.ckpt"
+                        log_every_n_steps=max(1, min(10, t.max_steps // 2)), enable_model_summary=False, num_sanity_val_steps=0, deterministic=False,
+                        plugins=[_atomic_checkpoint_io()], use_distributed_sampler=False, max_epochs=-1)
+    sampler.step_source = lambda: trainer.global_step  # after skipped (non-finite) steps, a new pass goes on from here
     trainer.fit(module, loader, ckpt_path=str(last) if resume and last.exists() else None)
     trainer.save_checkpoint(last)
     return last
 
 
+def _split_records(index: str | Path | dict, split: str) -> tuple[dict, list[dict]]:
+    """The index (as a dict) and the records of ``split``; ``"all"`` joins every split."""
+    from radocc.data.index import load_index
+
+    idx = load_index(index) if not isinstance(index, dict) else index
+    if split == "all":
+        idx = dict(idx, splits=dict(idx["splits"], all=[r for recs in idx["splits"].values() for r in recs]))
+    return idx, idx["splits"].get(split, [])
+
+
 def evaluate(ckpt: str | Path, index: str, split: str = "val", eval_mask: str | None = None, rank: int = 0,
-             world: int = 1, progress: bool = True) -> dict:
-    """Occ3D mIoU (+ lidarseg mIoU) of a checkpoint over a split. With ``world > 1`` (torch.distributed
-    initialised), each rank takes samples rank, rank + world, ... (none twice, none dropped) and the
-    confusion matrices are all-reduced."""
+             world: int = 1, progress: bool = True, tta: bool = False, rayiou: bool = False) -> dict:
+    """Occ3D mIoU, lidarseg mIoU and (``rayiou=True``) RayIoU of a checkpoint over a split.
+
+    ``split="all"`` evaluates every sample of the index. ``tta=True`` averages class probabilities
+    over the paper's test-time views (:mod:`radocc.engine.tta`). With ``world > 1`` (torch.distributed
+    initialised), each rank takes samples rank, rank + world, ... (none twice, none dropped) and all
+    counts are all-reduced."""
     from tqdm import tqdm
+
+    from radocc.engine.tta import PAPER_VIEWS, predict_probs_tta
+    from radocc.metrics.rayiou import RayIoU, scene_lidar_origins
 
     cfg, stage, state = load_checkpoint(ckpt)
     model = build_model(cfg, stage, state)
     mask_name = eval_mask or cfg.train.eval_mask
-    ds = OccDataset(index, split, data_config(cfg, stage, segments=False), train=False)
-    occ, seg = OccupancyMetric(), LidarSegMetric()
+    select_mask({"mask_camera": None, "mask_lidar": None}, mask_name)  # refuses an unknown mask name early
+    idx, records = _split_records(index, split)
+    ds = OccDataset(idx, split, data_config(cfg, stage, segments=False), train=False)
     grid = cfg.grid.build()
+    occ, seg = OccupancyMetric(), LidarSegMetric()
+    ray = RayIoU(grid) if rayiou else None
     for i in tqdm(range(rank, len(ds), world), desc=f"eval {split}", disable=not progress or rank != 0):
         batch = collate([ds[i]])
-        logits = predict_logits(model, stage, batch)
-        occ.update(logits.argmax(1), batch["semantics"], select_mask(batch, mask_name))
+        if tta:
+            logits = predict_probs_tta(lambda b: predict_logits(model, stage, b), batch, PAPER_VIEWS, grid)
+        else:
+            logits = predict_logits(model, stage, batch)
+        pred = logits.argmax(1)
+        occ.update(pred, batch["semantics"], select_mask(batch, mask_name))
         if "lidarseg_points" in batch:
             seg.update(predict_at_points(logits[0], batch["lidarseg_points"][0], grid), batch["lidarseg_labels"][0])
+        if ray is not None:
+            bound = min(-grid.lower[0], grid.upper[0], -grid.lower[1], grid.upper[1]) - 1.0
+            ray.update(pred[0], batch["semantics"][0], scene_lidar_origins(records, i, xy_bound=bound))
     occ.all_reduce()
     seg.all_reduce()
     res = occ.compute()
-    return {"stage": stage, "split": split, "metric": "Occ3D mIoU", "eval_mask": mask_name, "loss_mask": cfg.train.loss_mask,
-            "miou": res["miou"], "iou": res["iou"], "voxels": res["voxels"], "lidarseg_miou": seg.compute()["miou"],
-            "samples": len(ds)}
+    out = {"stage": stage, "split": split, "metric": "Occ3D mIoU", "eval_mask": mask_name, "loss_mask": cfg.train.loss_mask,
+           "tta": tta, "miou": res["miou"], "iou": res["iou"], "voxels": res["voxels"],
+           "lidarseg_miou": seg.compute()["miou"], "samples": len(ds)}
+    if ray is not None:
+        ray.all_reduce()
+        out["rayiou"] = ray.compute()
+    return out
 
 
 def results_table(rows: dict[str, dict]) -> str:
     """Markdown table in the paper's column order; header names the metric and the masks."""
     first = next(iter(rows.values()))
-    head = (f"Occ3D mIoU (%) on {first['split']}, voxels in mask_{first['eval_mask']} (loss mask: mask_{first['loss_mask']})\n\n"
-            "| Method | mIoU | " + " | ".join(COLUMNS) + " | lidarseg mIoU |\n|" + " --- |" * (len(COLUMNS) + 3) + "\n")
+    head = (f"Occ3D mIoU (%) on {first['split']} ({first['samples']} samples), voxels in mask_{first['eval_mask']} "
+            f"(loss mask: mask_{first['loss_mask']}); lidarseg mIoU over the 16 classes at the LiDAR points; "
+            f"RayIoU as SparseOcc (mean of 1/2/4 m, no mask)\n\n"
+            "| Method | mIoU | " + " | ".join(COLUMNS) + " | lidarseg mIoU | RayIoU |\n|" + " --- |" * (len(COLUMNS) + 4) + "\n")
     lines = []
     for name, r in rows.items():
         vals = " | ".join("-" if r["iou"][c] != r["iou"][c] else f"{r['iou'][c]:.2f}" for c in COLUMNS)
-        lines.append(f"| {name} | {r['miou']:.2f} | {vals} | {r['lidarseg_miou']:.2f} |")
+        ray = f"{r['rayiou']['rayiou']:.2f}" if "rayiou" in r else "-"
+        lines.append(f"| {name}{' (TTA)' if r.get('tta') else ''} | {r['miou']:.2f} | {vals} | {r['lidarseg_miou']:.2f} | {ray} |")
     return head + "\n".join(lines) + "\n"
 
 

@@ -96,6 +96,16 @@ class TrainConfig:
     """Voxels the occupancy loss counts: ``camera``, ``lidar`` or ``none`` (all)."""
     eval_mask: str = "camera"
     """Voxels the evaluation counts: ``camera``, ``lidar`` or ``none``."""
+    class_balance: bool = False
+    """Weight the occupancy cross-entropy by w_c = 1 / log(n_c + e), n_c the class's voxel count inside
+    the loss mask over the training split (normalised to mean 1), as RenderOcc/BEVDet-occ do."""
+    supervision: str = "dense"
+    """``dense`` (Occ3D voxels inside ``loss_mask``) or ``sparse`` (voxelised single-sweep lidarseg
+    points: a voxel is supervised with the majority class of the points in it, only where points fall)."""
+    checkpoint_every: int = 100
+    """Write OUT/last.ckpt every this many steps (atomically) and at the end."""
+    max_bad_steps: int = 10
+    """Stop the run after this many steps with a non-finite loss (each one is skipped and logged)."""
     num_rays: int = 4096
     """Rays per distillation step."""
     lambda_rdc: float = 100.0
