@@ -11,6 +11,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="radocc", description=__doc__)
     parser.add_argument("--version", action="version", version=f"radocc {__version__}")
     sub = parser.add_subparsers(dest="command")
+    from radocc.commands import ablate as ablate_cmd
     from radocc.commands import demo as demo_cmd
     from radocc.commands import export as export_cmd
     from radocc.commands import prepare as prepare_cmd
@@ -20,6 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     from radocc.commands import synth as synth_cmd
     from radocc.commands import train as train_cmd
 
+    ablate_cmd.add_parser(sub)
     demo_cmd.add_parser(sub)
     export_cmd.add_parser(sub)
     prepare_cmd.add_parser(sub)

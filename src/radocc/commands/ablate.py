@@ -1,0 +1,203 @@
+"""``radocc ablate``: distillation variants x seeds on the embedded world, each run cached.
+
+Variants come from ``configs/ablations.toml`` (a stage plus [train] overrides). Every (variant, seed)
+run lives in ``OUT/runs/<variant>-s<seed>/`` with its resolved config (``config.json``), its
+checkpoint and its evaluations (``eval-<split>.json``); a finished run or evaluation is never redone,
+so the table can be filled over several sittings. All students share one frozen teacher. The table
+(``OUT/ablation.md`` / ``.json``) gives mean and sample standard deviation over the seeds that are done.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+import tomllib
+from pathlib import Path
+
+
+def load_variants(path: str | Path) -> tuple[dict, dict]:
+    """``(variants, groups)`` from an ablation TOML; unknown [train] fields are refused here."""
+    from radocc.models.config import TrainConfig, _build
+
+    path = Path(path)
+    data = tomllib.loads(path.read_text())
+    variants = data.get("variants", {})
+    for name, v in variants.items():
+        if v.get("stage") not in ("baseline", "distill"):
+            raise ValueError(f"{path}: variant {name!r}: stage must be 'baseline' or 'distill', got {v.get('stage')!r}")
+        _build(TrainConfig, dict(v.get("train", {})), f"{path}:variants.{name}.train")
+    groups = data.get("groups", {})
+    for g, names in groups.items():
+        bad = [n for n in names if n not in variants]
+        if bad:
+            raise ValueError(f"{path}: group {g!r} names unknown variants {bad}")
+    return variants, groups
+
+
+def _done(ckpt: Path, steps: int) -> bool:
+    import torch
+
+    if not ckpt.exists():
+        return False
+    try:
+        return int(torch.load(ckpt, map_location="cpu", weights_only=True).get("global_step", -1)) >= steps
+    except Exception:
+        return False
+
+
+def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
+    from radocc.models.config import TrainConfig, _build
+
+    train = dict(dataclasses.asdict(base.train))
+    train.update(variant.get("train", {}))
+    train.update(seed=seed, max_steps=steps)
+    if train.get("segments") == "slic":
+        train["segments"] = str(world / "segments-slic")
+    return dataclasses.replace(base, train=_build(TrainConfig, train, "variant"))
+
+
+def ensure_slic(world: Path) -> Path:
+    """SLIC maps of every camera image of the world (``radocc segments``; resumable)."""
+    from radocc.commands.segments import precompute
+    from radocc.segments.slic import slic_segments
+
+    out = world / "segments-slic"
+    stats = precompute(world / "samples", out, slic_segments, progress=False)
+    if stats["failed"]:
+        raise RuntimeError(f"SLIC failed on {len(stats['failed'])} images, e.g. {stats['failed'][0]}")
+    return out
+
+
+def summarize(rows: dict[str, list[dict]], variants: dict, split: str) -> tuple[str, dict]:
+    def ms(vals):
+        vals = [v for v in vals if v == v]
+        if not vals:
+            return math.nan, math.nan
+        m = sum(vals) / len(vals)
+        sd = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else math.nan
+        return m, sd
+
+    def fmt(m, sd):
+        if m != m:
+            return "-"
+        return f"{m:.2f} ± {sd:.2f}" if sd == sd else f"{m:.2f}"
+
+    base = ms([r["miou"] for r in rows.get("baseline", [])])[0]
+    out = {}
+    lines = [f"Occ3D mIoU (%) on {split}, mean ± sample std over seeds (mask_camera); lidarseg mIoU likewise\n",
+             "| Variant | What | Seeds | mIoU | Δ vs baseline | lidarseg mIoU |", "| --- | --- | --- | --- | --- | --- |"]
+    for name, rs in rows.items():
+        m, sd = ms([r["miou"] for r in rs])
+        lm, lsd = ms([r["lidarseg_miou"] for r in rs])
+        seeds = sorted(r["seed"] for r in rs)
+        out[name] = {"seeds": seeds, "miou_mean": m, "miou_std": sd, "lidarseg_mean": lm, "lidarseg_std": lsd,
+                     "miou": [r["miou"] for r in rs]}
+        delta = f"{m - base:+.2f}" if base == base and m == m and name != "baseline" else "-"
+        lines.append(f"| {name} | {variants[name].get('about', '')} | {','.join(map(str, seeds))} | {fmt(m, sd)} | {delta} | "
+                     f"{fmt(lm, lsd)} |")
+    return "\n".join(lines) + "\n", out
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from radocc.engine.run import evaluate, train
+    from radocc.models import load_config
+
+    variants, groups = load_variants(args.variants_file)
+    names = []
+    for item in args.variants.split(","):
+        item = item.strip()
+        names += groups[item] if item in groups else [item]
+    unknown = [n for n in names if n not in variants]
+    if unknown:
+        raise SystemExit(f"unknown variant(s) {unknown}; known: {sorted(variants)}; groups: {sorted(groups)}")
+    names = list(dict.fromkeys(names))
+    seeds = [int(s) for s in args.seeds.split(",")]
+    world, out = Path(args.world), Path(args.out)
+    index = world / "index.json"
+    if not index.exists():
+        raise FileNotFoundError(f"{index}: no index; run `radocc demo` (it generates the world) or `radocc prepare`")
+    eval_index = Path(args.eval_index) if args.eval_index else index
+    base = load_config(args.config)
+    steps = args.steps or base.train.max_steps
+    teacher = Path(args.teacher) if args.teacher else out / "teacher" / "last.ckpt"
+    started = time.perf_counter()
+    if not _done(teacher, 1):
+        print(f"training the shared teacher ({steps} steps) -> {teacher}")
+        tcfg = dataclasses.replace(base, train=dataclasses.replace(base.train, max_steps=steps, seed=0))
+        teacher = train(tcfg, str(index), "teacher", teacher.parent, progress=not args.quiet)
+    torch.set_num_threads(args.threads)
+    plan = [(n, s) for n in names for s in seeds]
+    for k, (name, seed) in enumerate(plan):
+        run_dir = out / "runs" / f"{name}-s{seed}"
+        cfg = variant_config(base, variants[name], seed, steps, world)
+        if cfg.train.segments.endswith("segments-slic") and variants[name]["stage"] == "distill":
+            ensure_slic(world)
+        cfg_json = json.dumps(dataclasses.asdict(cfg), sort_keys=True)
+        meta_path = run_dir / "run.json"
+        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+        ckpt = run_dir / "last.ckpt"
+        if meta.get("config") != cfg_json or not _done(ckpt, steps):
+            if meta.get("config") not in (None, cfg_json):
+                print(f"  {name} seed {seed}: config changed since the cached run; retraining")
+            print(f"[{k + 1}/{len(plan)}] {name} seed {seed}: training ({variants[name]['stage']}, {steps} steps)", flush=True)
+            t0 = time.perf_counter()
+            train(cfg, str(index), variants[name]["stage"], run_dir,
+                  teacher_ckpt=str(teacher) if variants[name]["stage"] == "distill" else None, progress=not args.quiet)
+            meta = {"config": cfg_json, "variant": name, "seed": seed, "train_seconds": time.perf_counter() - t0,
+                    "teacher": str(teacher), "evals": {}}
+            meta_path.write_text(json.dumps(meta, indent=1))
+        else:
+            print(f"[{k + 1}/{len(plan)}] {name} seed {seed}: cached")
+        key = f"{eval_index.resolve()}:{args.split}"
+        if key not in meta.get("evals", {}):
+            t0 = time.perf_counter()
+            res = evaluate(ckpt, str(eval_index), args.split, progress=False)
+            res["eval_seconds"] = time.perf_counter() - t0
+            meta.setdefault("evals", {})[key] = res
+            meta_path.write_text(json.dumps(meta, indent=1))
+        r = meta["evals"][key]
+        print(f"    mIoU {r['miou']:.2f}  lidarseg {r['lidarseg_miou']:.2f}", flush=True)
+    # the table over every cached run of the chosen variants (seeds not asked for this time included)
+    rows: dict[str, list[dict]] = {}
+    cost = 0.0
+    key = f"{eval_index.resolve()}:{args.split}"
+    for name in names:
+        for meta_path in sorted((out / "runs").glob(f"{name}-s*/run.json")):
+            meta = json.loads(meta_path.read_text())
+            if meta.get("variant") != name or key not in meta.get("evals", {}):
+                continue
+            cost += meta.get("train_seconds", 0.0) + meta["evals"][key].get("eval_seconds", 0.0)
+            rows.setdefault(name, []).append(dict(meta["evals"][key], seed=meta["seed"]))
+    table, summary = summarize(rows, variants, f"{args.split} of {eval_index}")
+    stem = args.table or "ablation"
+    (out / f"{stem}.md").write_text(table)
+    (out / f"{stem}.json").write_text(json.dumps({"steps": steps, "split": args.split, "eval_index": str(eval_index),
+                                                  "variants": summary, "compute_seconds": cost}, indent=1))
+    print()
+    print(table)
+    print(f"this sitting {(time.perf_counter() - started) / 60:.1f} min; all cached runs in the table cost "
+          f"{cost / 60:.1f} min of this machine. Table: {out / (stem + '.md')}")
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    default_file = Path(__file__).resolve().parents[3] / "configs" / "ablations.toml"
+    p = sub.add_parser("ablate", help="distillation variants x seeds on the embedded world (cached per run)")
+    p.add_argument("--variants", default="main", help="comma-separated variant or group names (configs/ablations.toml)")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--world", default="outputs/demo/world", help="synthetic world with index.json (train split)")
+    p.add_argument("--eval-index", default=None, help="index to evaluate on (default: the world's)")
+    p.add_argument("--split", default="val", help="split of the evaluation index, or 'all'")
+    p.add_argument("--teacher", default=None, help="frozen teacher checkpoint (default: OUT/teacher, trained if absent)")
+    p.add_argument("--out", default="outputs/ablate")
+    p.add_argument("--config", default="tiny")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--table", default=None, help="table file stem (default: ablation)")
+    p.add_argument("--variants-file", default=str(default_file))
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)

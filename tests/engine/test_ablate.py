@@ -1,0 +1,63 @@
+"""`radocc ablate`: variants x seeds, cached per run, mean/std table."""
+import argparse
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from radocc.commands.ablate import load_variants, run, summarize
+
+VARIANTS = Path(__file__).resolve().parents[2] / "configs" / "ablations.toml"
+
+
+def test_shipped_variants_cover_the_papers_tables():
+    variants, groups = load_variants(VARIANTS)
+    for name in ("baseline", "prob_kd", "feature_kd", "bevdistill", "rdc_minus", "rdc", "sad", "rsc", "rdc_rsc",
+                 "prob_render", "rdc_rsc_slic"):
+        assert name in variants
+    assert set(groups["table5"]) == {"baseline", "rdc", "sad", "rsc", "rdc_rsc"}
+
+
+def test_mistyped_override_is_refused(tmp_path):
+    bad = tmp_path / "a.toml"
+    bad.write_text('[variants.x]\nstage = "distill"\ntrain = { lambda_rcd = 1.0 }\n')
+    with pytest.raises(ValueError, match=r"variants.x.train: unknown field\(s\) \['lambda_rcd'\]"):
+        load_variants(bad)
+
+
+def test_summary_is_mean_and_sample_std():
+    rows = {"baseline": [{"miou": 10.0, "lidarseg_miou": 5.0, "seed": 0}, {"miou": 12.0, "lidarseg_miou": 7.0, "seed": 1}],
+            "rdc": [{"miou": 13.0, "lidarseg_miou": 6.0, "seed": 0}]}
+    table, out = summarize(rows, {"baseline": {}, "rdc": {}}, "val")
+    assert out["baseline"]["miou_mean"] == 11.0 and out["baseline"]["miou_std"] == pytest.approx(math.sqrt(2))
+    assert "| baseline |  | 0,1 | 11.00 ± 1.41 | - |" in table and "| rdc |  | 0 | 13.00 | +2.00 |" in table
+
+
+@pytest.mark.slow
+def test_ablate_runs_caches_and_tabulates(tmp_path, capsys):
+    from radocc.data.index import build_index
+    from radocc.data.synth import VERSION, synthesize
+
+    world = tmp_path / "world"
+    synthesize(world, scenes=2, frames=2, seed=11, progress=False)
+    build_index(world, VERSION, out=world / "index.json", progress=False)
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text((VARIANTS.parent / "tiny.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
+                   .replace("workers = 2", "workers = 0").replace("num_rays = 4096", "num_rays = 256"))
+    args = argparse.Namespace(variants="baseline,rsc", seeds="0,1", world=str(world), eval_index=None, split="val",
+                              teacher=None, out=str(tmp_path / "abl"), config=str(cfg), steps=2, threads=2, table=None,
+                              variants_file=str(VARIANTS), quiet=True)
+    assert run(args) == 0
+    first = capsys.readouterr().out
+    assert first.count(": training (") == 4
+    meta = json.loads((tmp_path / "abl" / "runs" / "rsc-s1" / "run.json").read_text())
+    assert json.loads(meta["config"])["train"]["lambda_rdc"] == 0.0 and json.loads(meta["config"])["train"]["seed"] == 1
+    # a second sitting reuses every run and evaluation, and the table is the same
+    table = (tmp_path / "abl" / "ablation.md").read_text()
+    assert run(args) == 0
+    second = capsys.readouterr().out
+    assert ": training (" not in second and second.count(": cached") == 4
+    assert (tmp_path / "abl" / "ablation.md").read_text() == table
+    summary = json.loads((tmp_path / "abl" / "ablation.json").read_text())
+    assert summary["variants"]["baseline"]["seeds"] == [0, 1] and len(summary["variants"]["rsc"]["miou"]) == 2
