@@ -20,6 +20,7 @@ def main(argv: list[str] | None = None) -> int:
     from radocc.commands import segments as segments_cmd
     from radocc.commands import synth as synth_cmd
     from radocc.commands import train as train_cmd
+    from radocc.commands import vis as vis_cmd
 
     ablate_cmd.add_parser(sub)
     demo_cmd.add_parser(sub)
@@ -30,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     segments_cmd.add_parser(sub)
     synth_cmd.add_parser(sub)
     train_cmd.add_parser(sub)
+    vis_cmd.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

@@ -56,6 +56,19 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
         assert 0.0 <= r["miou"] <= 100.0 and r["eval_mask"] == "camera" and r["voxels"] > 0
     table = results_table(rows)
     assert "mask_camera" in table and "| RadOcc |" in table and table.count("\n") >= 5
+    # radocc vis on the same checkpoints: every figure is a real PNG
+    from PIL import Image
+
+    from radocc.cli import main
+
+    assert main(["vis", "--teacher", str(t_ckpt), "--baseline", str(b_ckpt), "--radocc", str(d_ckpt), "--data", index,
+                 "--runs", str(tmp_path), "--out", str(tmp_path / "vis")]) == 0
+    names = sorted(p.name for p in (tmp_path / "vis").glob("*.png"))
+    assert names == ["fig_3d.png", "fig_bev.png", "fig_ray_distributions.png", "fig_renders.png", "fig_segments.png",
+                     "fig_training.png"]
+    for n in names:
+        with Image.open(tmp_path / "vis" / n) as im:
+            assert im.size[0] > 300 and im.size[1] > 150
 
 
 def test_loss_falls_when_each_stage_fits_one_batch(world):
@@ -164,3 +177,17 @@ def test_class_balance_weights_favour_rare_classes(world):
     assert w.shape == (18,) and w.mean().item() == pytest.approx(1.0, abs=1e-6)
     assert w[FREE] == w.min()  # free is the commonest class inside mask_camera
     assert w.max() / w.min() > 1.5
+
+
+def test_segment_affinity_matrix_is_the_cosine_similarity_of_segment_means():
+    from radocc.vis.demo_figures import segment_affinity_matrix
+
+    sem = torch.tensor([[1.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [0, 0.5, 0.5], [9.0, 9.0, 9.0]])
+    seg = torch.tensor([0, 0, 1, 1, -1])  # the last pixel has no segment
+    ids, A = segment_affinity_matrix(sem, seg)
+    assert ids.tolist() == [0, 1]
+    assert A[0, 0] == pytest.approx(1.0) and A[0, 1] == pytest.approx(0.0)
+    assert A[1, 1] == pytest.approx(1.0, abs=1e-6)
+    sem2 = torch.tensor([[1.0, 1.0, 0], [1.0, 1.0, 0], [0, 1.0, 0], [0, 1.0, 0], [0.0, 0.0, 0.0]])
+    _, B = segment_affinity_matrix(sem2, seg)
+    assert B[0, 1] == pytest.approx(1 / 2**0.5, abs=1e-6)
