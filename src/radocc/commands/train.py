@@ -11,6 +11,10 @@ def run_train(args: argparse.Namespace) -> int:
     from radocc.models import load_config
 
     cfg = load_config(args.config)
+    if args.skip_bad:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, skip_bad_samples=True))
     last = train(cfg, args.data, args.stage, args.out, args.teacher, args.max_steps, args.resume, args.devices)
     print(f"wrote {last}")
     return 0
@@ -35,6 +39,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="run folder (checkpoints, CSV and TensorBoard logs)")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
+    p.add_argument("--skip-bad", action="store_true", help="train without the samples that fail to load (they are listed)")
     p.add_argument("--devices", type=int, default=1, help="processes (DDP on CPU via gloo, NCCL on GPUs)")
     p.set_defaults(func=run_train)
     e = sub.add_parser("eval", help="Occ3D mIoU, lidarseg mIoU and RayIoU of a checkpoint")

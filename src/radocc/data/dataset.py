@@ -145,7 +145,8 @@ class OccDataset(Dataset):
                 if self.cfg.segments == "instance":
                     seg = instance_segments(np.load(self.root / "instances" / cam / f"{name.stem}.npy"), background=-1)
                 else:
-                    seg = load_segment_map(Path(self.cfg.segments) / cam / f"{name.stem}.npy")
+                    seg = load_segment_map(Path(self.cfg.segments) / cam / f"{name.stem}.npy",
+                                           (rec["cams"][cam]["height"], rec["cams"][cam]["width"]))
                 segs.append(warp_segment_map(torch.from_numpy(seg), torch.from_numpy(A), (h, w)))
             out["segments"] = torch.stack(segs)
         return out

@@ -43,6 +43,8 @@ def load_points(path: str | Path, dims: int = 5) -> np.ndarray:
     if raw.size % dims:
         raise ValueError(f"{path}: {raw.size * 4} bytes is not a whole number of {dims}-float points")
     pts = raw.reshape(-1, dims)
+    if len(pts) == 0:
+        raise ValueError(f"{path}: empty point cloud (0 points)")
     if not np.isfinite(pts[:, :3]).all():
         raise ValueError(f"{path}: LiDAR points contain NaN or inf")
     return pts

@@ -50,13 +50,40 @@ def _tuples_to_lists(d):
     return d
 
 
-def build_model(cfg: ModelConfig, stage: str, state: dict | None = None) -> torch.nn.Module:
+def build_model(cfg: ModelConfig, stage: str, state: dict | None = None, where: str = "checkpoint") -> torch.nn.Module:
+    """The model of ``stage`` for ``cfg``; ``state`` must fit it key for key and shape for shape
+    (mismatches are listed, at most 8 of each kind)."""
     model = FusionTeacher(cfg) if stage == "teacher" else CameraStudent(cfg)
     if state is not None:
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise ValueError(f"checkpoint does not fit the {stage} model: missing {missing[:5]}, unexpected {unexpected[:5]}")
+        own = model.state_dict()
+        missing = [k for k in own if k not in state]
+        unexpected = [k for k in state if k not in own]
+        shapes = [f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in own
+                  if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+        if missing or unexpected or shapes:
+            parts = []
+            for label, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
+                if items:
+                    more = f" (+{len(items) - 8} more)" if len(items) > 8 else ""
+                    parts.append(f"{len(items)} {label}:\n    " + "\n    ".join(items[:8]) + more)
+            raise ValueError(f"{where} does not fit the {stage} model of its config ({cfg.student.num_classes} classes, "
+                             f"{cfg.student.backbone}):\n  " + "\n  ".join(parts))
+        model.load_state_dict(state)
     return model.eval()
+
+
+def check_samples(dataset) -> list[tuple[str, str]]:
+    """Load every sample of ``dataset`` once; ``[(sample token, reason)]`` for those that fail (the
+    reason names the file). Training runs this first so it never trains on a bad sample silently."""
+    from tqdm import tqdm
+
+    bad = []
+    for i in tqdm(range(len(dataset)), desc="checking samples", leave=False, disable=len(dataset) < 50):
+        try:
+            dataset[i]
+        except (ValueError, FileNotFoundError) as err:
+            bad.append((dataset.samples[i]["token"], str(err)))
+    return bad
 
 
 class StepSampler(torch.utils.data.Sampler):
@@ -162,10 +189,22 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
         if tcfg.grid != cfg.grid or tcfg.student.num_classes != cfg.student.num_classes:
             raise ValueError(f"{teacher_ckpt}: teacher grid/classes {tcfg.grid}/{tcfg.student.num_classes} do not match "
                              f"the student's {cfg.grid}/{cfg.student.num_classes}")
-        teacher = build_model(tcfg, "teacher", tstate)
+        teacher = build_model(tcfg, "teacher", tstate, where=str(teacher_ckpt))
     module = OccupancyModule(cfg, stage, teacher, class_weight=class_weights(index, cfg) if t.class_balance else None)
-    ds = OccDataset(index, "train", data_config(cfg, stage, segments=stage == "distill" and t.lambda_sad > 0), train=True,
-                    seed=t.seed)
+    dcfg = data_config(cfg, stage, segments=stage == "distill" and t.lambda_sad > 0)
+    from radocc.data.index import load_index
+
+    idx = load_index(index) if not isinstance(index, dict) else index
+    bad = check_samples(OccDataset(idx, "train", dcfg, train=False))
+    if bad:
+        report = "\n".join(f"  {tok}: {why}" for tok, why in bad)
+        if not t.skip_bad_samples:
+            raise ValueError(f"{len(bad)} of {len(idx['splits']['train'])} training samples are bad; nothing was trained. "
+                             f"Fix them, or set [train] skip_bad_samples = true (--skip-bad) to train without them:\n{report}")
+        print(f"skipping {len(bad)} bad training samples:\n{report}", flush=True)
+        drop = {tok for tok, _ in bad}
+        idx = dict(idx, splits=dict(idx["splits"], train=[r for r in idx["splits"]["train"] if r["token"] not in drop]))
+    ds = OccDataset(idx, "train", dcfg, train=True, seed=t.seed)
     last = out / "last.ckpt"
     start = 0
     if resume and last.exists():
@@ -210,7 +249,7 @@ def evaluate(ckpt: str | Path, index: str, split: str = "val", eval_mask: str | 
     from radocc.metrics.rayiou import RayIoU, scene_lidar_origins
 
     cfg, stage, state = load_checkpoint(ckpt)
-    model = build_model(cfg, stage, state)
+    model = build_model(cfg, stage, state, where=str(ckpt))
     mask_name = eval_mask or cfg.train.eval_mask
     select_mask({"mask_camera": None, "mask_lidar": None}, mask_name)  # refuses an unknown mask name early
     idx, records = _split_records(index, split)

@@ -102,6 +102,8 @@ class TrainConfig:
     supervision: str = "dense"
     """``dense`` (Occ3D voxels inside ``loss_mask``) or ``sparse`` (voxelised single-sweep lidarseg
     points: a voxel is supervised with the majority class of the points in it, only where points fall)."""
+    skip_bad_samples: bool = False
+    """Train without the samples that fail to load (reported); False = refuse to start and list them."""
     checkpoint_every: int = 100
     """Write OUT/last.ckpt every this many steps (atomically) and at the end."""
     max_bad_steps: int = 10
