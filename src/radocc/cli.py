@@ -8,6 +8,9 @@ from radocc import __version__
 
 
 def main(argv: list[str] | None = None) -> int:
+    from radocc._runtime import keep_freed_memory
+
+    keep_freed_memory()
     parser = argparse.ArgumentParser(prog="radocc", description=__doc__)
     parser.add_argument("--version", action="version", version=f"radocc {__version__}")
     sub = parser.add_subparsers(dest="command")

@@ -70,6 +70,49 @@ def ensure_slic(world: Path) -> Path:
     return out
 
 
+def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Path, out: Path, teacher: Path,
+               prefix: str = "", progress: bool = True) -> dict:
+    """Train ``OUT/runs/<name>-s<seed>`` unless a finished run with the same resolved config is
+    cached; returns its ``run.json`` (config, seed, training seconds, evaluations)."""
+    from radocc.engine.run import train
+
+    run_dir = out / "runs" / f"{name}-s{seed}"
+    cfg = variant_config(base, variant, seed, steps, world)
+    if cfg.train.segments.endswith("segments-slic") and variant["stage"] == "distill":
+        ensure_slic(world)
+    cfg_json = json.dumps(dataclasses.asdict(cfg), sort_keys=True)
+    meta_path = run_dir / "run.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    ckpt = run_dir / "last.ckpt"
+    if meta.get("config") == cfg_json and _done(ckpt, steps):
+        print(f"{prefix}{name} seed {seed}: cached", flush=True)
+        return meta
+    if meta.get("config") not in (None, cfg_json):
+        print(f"  {name} seed {seed}: config changed since the cached run; retraining")
+    print(f"{prefix}{name} seed {seed}: training ({variant['stage']}, {steps} steps)", flush=True)
+    t0 = time.perf_counter()
+    train(cfg, str(world / "index.json"), variant["stage"], run_dir,
+          teacher_ckpt=str(teacher) if variant["stage"] == "distill" else None, progress=progress)
+    meta = {"config": cfg_json, "variant": name, "seed": seed, "train_seconds": time.perf_counter() - t0,
+            "teacher": str(teacher), "evals": {}}
+    meta_path.write_text(json.dumps(meta, indent=1))
+    return meta
+
+
+def ensure_eval(meta: dict, run_dir: Path, eval_index: Path, split: str, **kw) -> dict:
+    """The run's evaluation on ``(eval_index, split)``, computed once and cached in its run.json."""
+    from radocc.engine.run import evaluate
+
+    key = f"{Path(eval_index).resolve()}:{split}" + "".join(f":{k}={v}" for k, v in sorted(kw.items()))
+    if key not in meta.get("evals", {}):
+        t0 = time.perf_counter()
+        res = evaluate(run_dir / "last.ckpt", str(eval_index), split, progress=False, **kw)
+        res["eval_seconds"] = time.perf_counter() - t0
+        meta.setdefault("evals", {})[key] = res
+        (run_dir / "run.json").write_text(json.dumps(meta, indent=1))
+    return meta["evals"][key]
+
+
 def summarize(rows: dict[str, list[dict]], variants: dict, split: str) -> tuple[str, dict]:
     def ms(vals):
         vals = [v for v in vals if v == v]
@@ -103,7 +146,7 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str) -> tuple[
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from radocc.engine.run import evaluate, train
+    from radocc.engine.run import train
     from radocc.models import load_config
 
     variants, groups = load_variants(args.variants_file)
@@ -132,34 +175,9 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     plan = [(n, s) for n in names for s in seeds]
     for k, (name, seed) in enumerate(plan):
-        run_dir = out / "runs" / f"{name}-s{seed}"
-        cfg = variant_config(base, variants[name], seed, steps, world)
-        if cfg.train.segments.endswith("segments-slic") and variants[name]["stage"] == "distill":
-            ensure_slic(world)
-        cfg_json = json.dumps(dataclasses.asdict(cfg), sort_keys=True)
-        meta_path = run_dir / "run.json"
-        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-        ckpt = run_dir / "last.ckpt"
-        if meta.get("config") != cfg_json or not _done(ckpt, steps):
-            if meta.get("config") not in (None, cfg_json):
-                print(f"  {name} seed {seed}: config changed since the cached run; retraining")
-            print(f"[{k + 1}/{len(plan)}] {name} seed {seed}: training ({variants[name]['stage']}, {steps} steps)", flush=True)
-            t0 = time.perf_counter()
-            train(cfg, str(index), variants[name]["stage"], run_dir,
-                  teacher_ckpt=str(teacher) if variants[name]["stage"] == "distill" else None, progress=not args.quiet)
-            meta = {"config": cfg_json, "variant": name, "seed": seed, "train_seconds": time.perf_counter() - t0,
-                    "teacher": str(teacher), "evals": {}}
-            meta_path.write_text(json.dumps(meta, indent=1))
-        else:
-            print(f"[{k + 1}/{len(plan)}] {name} seed {seed}: cached")
-        key = f"{eval_index.resolve()}:{args.split}"
-        if key not in meta.get("evals", {}):
-            t0 = time.perf_counter()
-            res = evaluate(ckpt, str(eval_index), args.split, progress=False)
-            res["eval_seconds"] = time.perf_counter() - t0
-            meta.setdefault("evals", {})[key] = res
-            meta_path.write_text(json.dumps(meta, indent=1))
-        r = meta["evals"][key]
+        meta = ensure_run(base, name, variants[name], seed, steps, world, out, teacher, f"[{k + 1}/{len(plan)}] ",
+                          progress=not args.quiet)
+        r = ensure_eval(meta, out / "runs" / f"{name}-s{seed}", eval_index, args.split)
         print(f"    mIoU {r['miou']:.2f}  lidarseg {r['lidarseg_miou']:.2f}", flush=True)
     # the table over every cached run of the chosen variants (seeds not asked for this time included)
     rows: dict[str, list[dict]] = {}
@@ -170,6 +188,9 @@ def run(args: argparse.Namespace) -> int:
             meta = json.loads(meta_path.read_text())
             if meta.get("variant") != name or key not in meta.get("evals", {}):
                 continue
+            same = json.dumps(dataclasses.asdict(variant_config(base, variants[name], meta["seed"], steps, world)), sort_keys=True)
+            if meta.get("config") != same:
+                continue  # a run of another preset or length: not comparable
             cost += meta.get("train_seconds", 0.0) + meta["evals"][key].get("eval_seconds", 0.0)
             rows.setdefault(name, []).append(dict(meta["evals"][key], seed=meta["seed"]))
     table, summary = summarize(rows, variants, f"{args.split} of {eval_index}")
@@ -189,11 +210,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ablate", help="distillation variants x seeds on the embedded world (cached per run)")
     p.add_argument("--variants", default="main", help="comma-separated variant or group names (configs/ablations.toml)")
     p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--world", default="outputs/demo/world", help="synthetic world with index.json (train split)")
+    p.add_argument("--world", default="outputs/demo/world", help="synthetic world with index.json (train split); "
+                   "the demo's by default, so the demo's runs are reused")
     p.add_argument("--eval-index", default=None, help="index to evaluate on (default: the world's)")
     p.add_argument("--split", default="val", help="split of the evaluation index, or 'all'")
     p.add_argument("--teacher", default=None, help="frozen teacher checkpoint (default: OUT/teacher, trained if absent)")
-    p.add_argument("--out", default="outputs/ablate")
+    p.add_argument("--out", default="outputs/demo", help="holds teacher/ and runs/ (the demo's by default)")
     p.add_argument("--config", default="tiny")
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--threads", type=int, default=2)

@@ -27,6 +27,7 @@ def _done(ckpt: Path, steps: int) -> bool:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from radocc.commands.ablate import ensure_eval, ensure_run, load_variants
     from radocc.data.index import build_index
     from radocc.data.synth import VERSION, synthesize
     from radocc.engine.run import evaluate, results_table, train
@@ -40,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     stages = []
     if not (world / VERSION / "scene.json").exists():
         t0 = time.perf_counter()
-        print(f"[1/5] generating the synthetic world ({scenes} scenes x {frames} frames) in {world}")
+        print(f"[1/5] generating the synthetic world ({scenes} scenes x {frames} frames) in {world}", flush=True)
         synthesize(world, scenes=scenes, frames=frames, seed=args.seed)
         stages.append(("synthetic world", time.perf_counter() - t0))
     index = world / "index.json"
@@ -49,33 +50,72 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     steps = args.steps or (20 if args.quick else cfg.train.max_steps)
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=steps, seed=args.seed))
-    ckpts = {}
-    plan = [("teacher", "teacher", None), ("baseline", "baseline", None), ("radocc", "distill", "teacher")]
-    for i, (name, stage, teacher) in enumerate(plan):
-        ckpt = out / name / "last.ckpt"
-        if _done(ckpt, steps):
-            print(f"[{i + 2}/5] {name}: reusing {ckpt}")
-        else:
-            t0 = time.perf_counter()
-            print(f"[{i + 2}/5] training {name} ({stage}, {steps} steps)")
-            ckpt = train(cfg, str(index), stage, out / name, teacher_ckpt=str(ckpts[teacher]) if teacher else None)
-            stages.append((f"train {name}", time.perf_counter() - t0))
-        ckpts[name] = ckpt
+    variants, _ = load_variants(args.variants_file)
+    if args.radocc_variant not in variants or variants[args.radocc_variant]["stage"] != "distill":
+        raise ValueError(f"--radocc-variant {args.radocc_variant!r} is not a distill variant of {args.variants_file}")
+    # relative cost per step (teacher, baseline, distill) measured on this machine; the first stage calibrates
+    weight = {"teacher": 1.0, "baseline": 0.65, "distill": 1.15}
+    per_unit = None
+
+    def eta(remaining: list[str]) -> str:
+        if per_unit is None:
+            return ""
+        secs = per_unit * steps * sum(weight[r] for r in remaining) + 30
+        return f" (about {secs / 60:.0f} min left)"
+
+    teacher = out / "teacher" / "last.ckpt"
+    if _done(teacher, steps):
+        print(f"[2/5] teacher: reusing {teacher}", flush=True)
+    else:
+        t0 = time.perf_counter()
+        print(f"[2/5] training the teacher (LiDAR + camera, {steps} steps)", flush=True)
+        teacher = train(cfg, str(index), "teacher", out / "teacher")
+        stages.append(("train teacher", time.perf_counter() - t0))
+        per_unit = stages[-1][1] / steps / weight["teacher"]
+    runs = {}
+    for k, (name, variant) in enumerate((("baseline", "baseline"), ("radocc", args.radocc_variant))):
+        t0 = time.perf_counter()
+        left = ["baseline", "distill"][k:]
+        meta = ensure_run(cfg, variant, variants[variant], args.seed, steps, world, out, teacher,
+                          f"[{k + 3}/5] {name}: ")
+        if time.perf_counter() - t0 > 60:
+            stages.append((f"train {name} ({variant})", time.perf_counter() - t0))
+            per_unit = stages[-1][1] / steps / weight[left[0]]
+            print(f"  done in {stages[-1][1] / 60:.1f} min" + eta(left[1:]), flush=True)
+        runs[name] = (variant, meta)
     t0 = time.perf_counter()
-    print("[5/5] evaluating on the held-out scenes")
+    print("[5/5] evaluating on the held-out scenes (Occ3D mIoU, lidarseg mIoU, RayIoU)", flush=True)
     torch.set_num_threads(2)
-    rows = {"Baseline": evaluate(ckpts["baseline"], str(index), "val"), "RadOcc": evaluate(ckpts["radocc"], str(index), "val"),
-            "Teacher (LiDAR+camera)": evaluate(ckpts["teacher"], str(index), "val")}
+    rows = {}
+    for name, label in (("baseline", "Baseline"), ("radocc", "RadOcc")):
+        variant, meta = runs[name]
+        rows[label if variant == "rdc_rsc" or name == "baseline" else f"RadOcc ({variant})"] = ensure_eval(
+            meta, out / "runs" / f"{variant}-s{args.seed}", index, "val", rayiou=True)
+    t_eval = out / "teacher" / "eval-val.json"
+    if t_eval.exists() and json.loads(t_eval.read_text()).get("ckpt_mtime") == teacher.stat().st_mtime:
+        rows["Teacher (LiDAR+camera)"] = json.loads(t_eval.read_text())
+    else:
+        rows["Teacher (LiDAR+camera)"] = dict(evaluate(teacher, str(index), "val", rayiou=True, progress=False),
+                                              ckpt_mtime=teacher.stat().st_mtime)
+        t_eval.write_text(json.dumps(rows["Teacher (LiDAR+camera)"]))
     stages.append(("evaluate", time.perf_counter() - t0))
     table = results_table(rows)
     (out / "results.md").write_text(table)
     (out / "results.json").write_text(json.dumps({"rows": rows, "stages_seconds": dict(stages), "steps": steps,
-                                                  "seed": args.seed}, indent=1))
+                                                  "seed": args.seed, "radocc_variant": args.radocc_variant}, indent=1))
     figures = []
+    ckpts = {"teacher": teacher, "baseline": out / "runs" / f"baseline-s{args.seed}" / "last.ckpt",
+             "radocc": out / "runs" / f"{args.radocc_variant}-s{args.seed}" / "last.ckpt"}
     try:
         from radocc.vis.demo_figures import demo_figures
 
-        figures = demo_figures(out, ckpts, str(index))
+        runs_root = out / "figure-runs"
+        runs_root.mkdir(exist_ok=True)
+        for name, ck in ckpts.items():  # training curves: each run's own logs
+            link = runs_root / name
+            if not link.exists():
+                link.symlink_to(ck.parent.resolve(), target_is_directory=True)
+        figures = demo_figures(out, ckpts, str(index), runs_root=runs_root)
     except Exception as err:  # figures never lose the results
         print(f"figures failed: {type(err).__name__}: {err}")
     print()
@@ -95,4 +135,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--world", default=None, help="use this synthetic world folder (generated if absent)")
     p.add_argument("--steps", type=int, default=None, help="training steps per model")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--radocc-variant", default="rdc_rsc",
+                   help="the distill variant shown as RadOcc (configs/ablations.toml; default: the paper's weights)")
+    p.add_argument("--variants-file", default=str(Path(__file__).resolve().parents[3] / "configs" / "ablations.toml"))
     p.set_defaults(func=run)

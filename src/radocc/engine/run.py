@@ -173,6 +173,9 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
+    from radocc._runtime import keep_freed_memory
+
+    keep_freed_memory()
     out = Path(out)
     t = cfg.train
     if max_steps is not None:
