@@ -220,3 +220,21 @@ def test_sample_fields_history_segments_and_collate(synth_root):
     assert torch.allclose(e["img_aug"][0], torch.from_numpy(image_aug_matrix(176 / 264, (0.0, 0.0), False, 0.0, 176, 64)).float())
     batch = collate([ds[0], ds[1]])
     assert batch["images"].shape == (2, 6, 3, 64, 176) and len(batch["points"]) == 2
+
+
+def test_each_pass_draws_new_augmentations_reproducibly(synth_root):
+    index = build_index(synth_root, VERSION, progress=False)
+    ds = OccDataset(index, "train", DataConfig(grid=MINI, input_size=(32, 88), lidar=False), train=True, seed=4)
+    a0, a0_again, a1 = ds[(0, 1)], ds[(0, 1)], ds[(1, 1)]
+    assert torch.equal(a0["img_aug"], a0_again["img_aug"]) and torch.equal(a0["images"], a0_again["images"])
+    assert not torch.equal(a0["img_aug"], a1["img_aug"])  # epoch 1 draws another augmentation of sample 1
+    assert torch.equal(ds[1]["img_aug"], a0["img_aug"])  # a plain index is epoch 0
+
+
+def test_training_sampler_yields_epoch_and_index_and_resumes_in_place():
+    from radocc.engine.run import StepSampler
+
+    full = list(StepSampler(5, seed=2, batch_size=2, total_steps=6))
+    assert len(full) == 12 and [e for e, _ in full] == [0] * 5 + [1] * 5 + [2] * 2
+    assert sorted(i for e, i in full if e == 0) == list(range(5))  # each epoch is a permutation
+    assert list(StepSampler(5, seed=2, batch_size=2, total_steps=6, start_step=4)) == full[8:]

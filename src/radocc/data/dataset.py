@@ -101,9 +101,12 @@ class OccDataset(Dataset):
             out.append(np.concatenate([q, p[:, 3:4], np.full((len(q), 1), lag)], 1))
         return np.concatenate(out).astype(np.float32), raw
 
-    def __getitem__(self, i: int) -> dict:
+    def __getitem__(self, item: int | tuple[int, int]) -> dict:
+        """``item`` is a sample index, or ``(epoch, index)`` (what the training sampler yields) so
+        that each pass over the data draws new augmentations, reproducibly."""
+        epoch, i = item if isinstance(item, tuple) else (self.epoch, item)
         rec = self.samples[i]
-        rng = np.random.default_rng([self.seed, self.epoch, i]) if self.train else None
+        rng = np.random.default_rng([self.seed, epoch, i]) if self.train else None
         h, w = self.cfg.input_size
         augs = [sample_image_aug(rng, (rec["cams"][c]["height"], rec["cams"][c]["width"]), (h, w), self.cfg.aug)
                 for c in CAMERA_NAMES]

@@ -87,7 +87,7 @@ def check_samples(dataset) -> list[tuple[str, str]]:
 
 
 class StepSampler(torch.utils.data.Sampler):
-    """Sample order as a pure function of (seed, step): epoch e is ``randperm(n)`` seeded by
+    """Sample order as a pure function of (seed, step), yielding ``(epoch, index)``: epoch e is ``randperm(n)`` seeded by
     ``seed + e``, epochs are concatenated into one stream, and step s of rank r takes the stream's
     items ``[(s * world + r) * batch, ... + batch)``. So every process (DDP or not) sees a disjoint
     share, and a resumed run (``start_step`` = the checkpoint's step) sees exactly what the
@@ -119,7 +119,7 @@ class StepSampler(torch.utils.data.Sampler):
                 e = k // self.n
                 if e not in perms:
                     perms = {e: torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed + e)).tolist()}
-                yield perms[e][k % self.n]
+                yield e, perms[e][k % self.n]  # (epoch, index): the epoch seeds the sample's augmentation
 
 
 def _atomic_checkpoint_io():
