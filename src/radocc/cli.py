@@ -16,6 +16,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command")
     from radocc.commands import ablate as ablate_cmd
     from radocc.commands import demo as demo_cmd
+    from radocc.commands import diagnose as diagnose_cmd
     from radocc.commands import export as export_cmd
     from radocc.commands import prepare as prepare_cmd
     from radocc.commands import profile as profile_cmd
@@ -27,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ablate_cmd.add_parser(sub)
     demo_cmd.add_parser(sub)
+    diagnose_cmd.add_parser(sub)
     export_cmd.add_parser(sub)
     prepare_cmd.add_parser(sub)
     profile_cmd.add_parser(sub)

@@ -1,6 +1,7 @@
 """Two-stage training on the tiny synthetic world (nerfstudio-style: every method trains a few steps)
 and evaluation, one process vs two (torch.distributed, gloo)."""
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -69,6 +70,17 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
     for n in names:
         with Image.open(tmp_path / "vis" / n) as im:
             assert im.size[0] > 300 and im.size[1] > 150
+    # radocc diagnose: the reference's KL to itself is 0; every statistic is in range
+    from radocc.engine.diagnose import diagnose
+
+    d = diagnose({"teacher": str(t_ckpt), "baseline": str(b_ckpt), "radocc": str(d_ckpt)}, index, "val", num_rays=256,
+                 max_samples=2)
+    assert d["teacher"]["kl_to_teacher"] == pytest.approx(0.0, abs=1e-6) and d["baseline"]["kl_to_teacher"] > 0
+    for name in ("teacher", "baseline", "radocc"):
+        r = d[name]
+        assert 0 <= r["class_acc"] <= 100 and r["depth_err"] >= 0 and 0 <= r["escaped"] <= 1
+        assert 0 <= r["entropy"] <= math.log(200)
+    assert d["_rays"]["rays"] == 512
 
 
 def test_loss_falls_when_each_stage_fits_one_batch(world):
