@@ -47,7 +47,7 @@ def test_ablate_runs_caches_and_tabulates(tmp_path, capsys):
                    .replace("workers = 2", "workers = 0").replace("num_rays = 4096", "num_rays = 256"))
     args = argparse.Namespace(variants="baseline,rsc", seeds="0,1", world=str(world), eval_index=None, split="val",
                               teacher=None, out=str(tmp_path / "abl"), config=str(cfg), steps=2, threads=2, table=None,
-                              variants_file=str(VARIANTS), quiet=True)
+                              variants_file=str(VARIANTS), quiet=True, cached_only=False)
     assert run(args) == 0
     first = capsys.readouterr().out
     assert first.count(": training (") == 4

@@ -175,6 +175,11 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     plan = [(n, s) for n in names for s in seeds]
     for k, (name, seed) in enumerate(plan):
+        if args.cached_only:
+            mp = out / "runs" / f"{name}-s{seed}" / "run.json"
+            cfg_json = json.dumps(dataclasses.asdict(variant_config(base, variants[name], seed, steps, world)), sort_keys=True)
+            if not mp.exists() or json.loads(mp.read_text()).get("config") != cfg_json:
+                continue
         meta = ensure_run(base, name, variants[name], seed, steps, world, out, teacher, f"[{k + 1}/{len(plan)}] ",
                           progress=not args.quiet)
         r = ensure_eval(meta, out / "runs" / f"{name}-s{seed}", eval_index, args.split)
@@ -222,4 +227,5 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--table", default=None, help="table file stem (default: ablation)")
     p.add_argument("--variants-file", default=str(default_file))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--cached-only", action="store_true", help="train nothing: evaluate and tabulate the cached runs")
     p.set_defaults(func=run)

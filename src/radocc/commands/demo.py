@@ -72,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
         teacher = train(cfg, str(index), "teacher", out / "teacher")
         stages.append(("train teacher", time.perf_counter() - t0))
         per_unit = stages[-1][1] / steps / weight["teacher"]
+        print(f"  done in {stages[-1][1] / 60:.1f} min" + eta(["baseline", "distill"]), flush=True)
     runs = {}
     for k, (name, variant) in enumerate((("baseline", "baseline"), ("radocc", args.radocc_variant))):
         t0 = time.perf_counter()

@@ -15,7 +15,8 @@ def run_train(args: argparse.Namespace) -> int:
         import dataclasses
 
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, skip_bad_samples=True))
-    last = train(cfg, args.data, args.stage, args.out, args.teacher, args.max_steps, args.resume, args.devices)
+    last = train(cfg, args.data, args.stage, args.out, args.teacher, args.max_steps, args.resume, args.devices,
+                 num_nodes=args.num_nodes)
     print(f"wrote {last}")
     return 0
 
@@ -40,7 +41,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     p.add_argument("--skip-bad", action="store_true", help="train without the samples that fail to load (they are listed)")
-    p.add_argument("--devices", type=int, default=1, help="processes (DDP on CPU via gloo, NCCL on GPUs)")
+    p.add_argument("--devices", type=int, default=1, help="processes per node (DDP on CPU via gloo, NCCL on GPUs)")
+    p.add_argument("--num-nodes", type=int, default=1,
+                   help="nodes; launch one `radocc train` per node with torchrun or SLURM (Lightning reads their environment)")
     p.set_defaults(func=run_train)
     e = sub.add_parser("eval", help="Occ3D mIoU, lidarseg mIoU and RayIoU of a checkpoint")
     e.add_argument("--ckpt", required=True)

@@ -163,7 +163,7 @@ def class_weights(index: str, cfg: ModelConfig, split: str = "train") -> torch.T
 
 def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckpt: str | None = None,
           max_steps: int | None = None, resume: bool = False, devices: int = 1, progress: bool = True,
-          callbacks: list | None = None) -> Path:
+          callbacks: list | None = None, num_nodes: int = 1) -> Path:
     """Train one stage; returns the path of the last checkpoint (config inside).
 
     ``resume=True`` continues from ``out/last.ckpt`` (weights, optimizer, schedule, step; the data
@@ -217,14 +217,14 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
                         persistent_workers=t.workers > 0, drop_last=True)
     ckpt_cb = ModelCheckpoint(dirpath=out, filename="last", save_last=False, every_n_train_steps=max(1, min(t.checkpoint_every, t.max_steps)),
                               save_top_k=1, enable_version_counter=False)
-    trainer = L.Trainer(max_steps=t.max_steps, accelerator="auto", devices=devices,
-                        strategy="ddp" if devices > 1 else "auto", gradient_clip_val=t.grad_clip, callbacks=[ckpt_cb, *(callbacks or [])],
+    trainer = L.Trainer(max_steps=t.max_steps, accelerator="auto", devices=devices, num_nodes=num_nodes,
+                        strategy="ddp" if devices > 1 or num_nodes > 1 else "auto", gradient_clip_val=t.grad_clip, callbacks=[ckpt_cb, *(callbacks or [])],
                         logger=[CSVLogger(out, name="logs"), TensorBoardLogger(out, name="tb")], enable_progress_bar=progress,
                         log_every_n_steps=max(1, min(10, t.max_steps // 2)), enable_model_summary=False, num_sanity_val_steps=0, deterministic=False,
                         plugins=[_atomic_checkpoint_io()], use_distributed_sampler=False, max_epochs=-1)
     sampler.step_source = lambda: trainer.global_step  # after skipped (non-finite) steps, a new pass goes on from here
     trainer.fit(module, loader, ckpt_path=str(last) if resume and last.exists() else None)
-    trainer.save_checkpoint(last)
+    trainer.save_checkpoint(last, weights_only=False)  # with optimizer state, for --resume
     return last
 
 
