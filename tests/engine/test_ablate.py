@@ -59,5 +59,13 @@ def test_ablate_runs_caches_and_tabulates(tmp_path, capsys):
     second = capsys.readouterr().out
     assert ": training (" not in second and second.count(": cached") == 4
     assert (tmp_path / "abl" / "ablation.md").read_text() == table
+    # a new teacher invalidates the distilled runs, not the baselines
+    import os
+
+    t = tmp_path / "abl" / "teacher" / "last.ckpt"
+    os.utime(t, ns=(t.stat().st_atime_ns, t.stat().st_mtime_ns + 10**9))
+    assert run(argparse.Namespace(**dict(vars(args), seeds="0"))) == 0
+    third = capsys.readouterr().out
+    assert "rsc seed 0: the teacher changed" in third and "baseline seed 0: cached" in third
     summary = json.loads((tmp_path / "abl" / "ablation.json").read_text())
     assert summary["variants"]["baseline"]["seeds"] == [0, 1] and len(summary["variants"]["rsc"]["miou"]) == 2

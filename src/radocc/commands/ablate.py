@@ -70,6 +70,27 @@ def ensure_slic(world: Path) -> Path:
     return out
 
 
+def same_config(cached_json: str | None, cfg) -> bool:
+    """Whether a cached run's config equals ``cfg``; fields added to the config since the run was
+    cached count as their defaults."""
+    from radocc.engine.run import _tuples_to_lists
+    from radocc.models import ModelConfig
+    from radocc.models.config import _build
+
+    if not cached_json:
+        return False
+    try:
+        return _build(ModelConfig, _tuples_to_lists(json.loads(cached_json)), "cached run") == cfg
+    except ValueError:  # a field that no longer exists
+        return False
+
+
+def teacher_stamp(teacher: Path) -> str:
+    """Identity of a teacher checkpoint for the cache: size and modification time."""
+    st = Path(teacher).stat()
+    return f"{st.st_size}:{st.st_mtime_ns}"
+
+
 def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Path, out: Path, teacher: Path,
                prefix: str = "", progress: bool = True) -> dict:
     """Train ``OUT/runs/<name>-s<seed>`` unless a finished run with the same resolved config is
@@ -84,17 +105,24 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
     meta_path = run_dir / "run.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     ckpt = run_dir / "last.ckpt"
-    if meta.get("config") == cfg_json and _done(ckpt, steps):
-        print(f"{prefix}{name} seed {seed}: cached", flush=True)
-        return meta
-    if meta.get("config") not in (None, cfg_json):
+    stamp = teacher_stamp(teacher) if variant["stage"] == "distill" else None
+    if same_config(meta.get("config"), cfg) and _done(ckpt, steps):
+        legacy = "teacher_stamp" not in meta and meta.get("teacher", str(teacher)) == str(teacher)  # cached before stamps
+        if meta.get("teacher_stamp") == stamp or legacy:
+            if "teacher_stamp" not in meta:
+                meta["teacher_stamp"] = stamp
+                meta_path.write_text(json.dumps(meta, indent=1))
+            print(f"{prefix}{name} seed {seed}: cached", flush=True)
+            return meta
+        print(f"  {name} seed {seed}: the teacher changed since the cached run; retraining")
+    if meta.get("config") is not None:
         print(f"  {name} seed {seed}: config changed since the cached run; retraining")
     print(f"{prefix}{name} seed {seed}: training ({variant['stage']}, {steps} steps)", flush=True)
     t0 = time.perf_counter()
     train(cfg, str(world / "index.json"), variant["stage"], run_dir,
           teacher_ckpt=str(teacher) if variant["stage"] == "distill" else None, progress=progress)
     meta = {"config": cfg_json, "variant": name, "seed": seed, "train_seconds": time.perf_counter() - t0,
-            "teacher": str(teacher), "evals": {}}
+            "teacher": str(teacher), "teacher_stamp": stamp, "evals": {}}
     meta_path.write_text(json.dumps(meta, indent=1))
     return meta
 
@@ -177,8 +205,8 @@ def run(args: argparse.Namespace) -> int:
     for k, (name, seed) in enumerate(plan):
         if args.cached_only:
             mp = out / "runs" / f"{name}-s{seed}" / "run.json"
-            cfg_json = json.dumps(dataclasses.asdict(variant_config(base, variants[name], seed, steps, world)), sort_keys=True)
-            if not mp.exists() or json.loads(mp.read_text()).get("config") != cfg_json:
+            if not mp.exists() or not same_config(json.loads(mp.read_text()).get("config"),
+                                                  variant_config(base, variants[name], seed, steps, world)):
                 continue
         meta = ensure_run(base, name, variants[name], seed, steps, world, out, teacher, f"[{k + 1}/{len(plan)}] ",
                           progress=not args.quiet)
@@ -193,8 +221,7 @@ def run(args: argparse.Namespace) -> int:
             meta = json.loads(meta_path.read_text())
             if meta.get("variant") != name or key not in meta.get("evals", {}):
                 continue
-            same = json.dumps(dataclasses.asdict(variant_config(base, variants[name], meta["seed"], steps, world)), sort_keys=True)
-            if meta.get("config") != same:
+            if not same_config(meta.get("config"), variant_config(base, variants[name], meta["seed"], steps, world)):
                 continue  # a run of another preset or length: not comparable
             cost += meta.get("train_seconds", 0.0) + meta["evals"][key].get("eval_seconds", 0.0)
             rows.setdefault(name, []).append(dict(meta["evals"][key], seed=meta["seed"]))

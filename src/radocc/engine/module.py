@@ -96,7 +96,8 @@ class OccupancyModule(L.LightningModule):
             self.__dict__["frozen_teacher"] = teacher  # not a submodule: never in the optimizer or the checkpoint
             t = cfg.train
             self.distill = RenderedDistillation(cfg.grid.build(), num_rays=t.num_rays, lambda_rdc=t.lambda_rdc,
-                                                lambda_sad=t.lambda_sad, lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog)
+                                                lambda_sad=t.lambda_sad, lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog,
+                                                rdc_variant=t.rdc_variant, rdc_temperature=t.rdc_temperature)
 
     def forward(self, batch: dict) -> dict:
         if self.stage == "teacher":

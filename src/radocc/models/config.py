@@ -112,6 +112,11 @@ class TrainConfig:
     """Rays per distillation step."""
     lambda_rdc: float = 100.0
     """RDC weight (0 = off)."""
+    rdc_variant: str = "kl"
+    """``kl`` (DESIGN.md: KL over (w_1..w_N, T_{N+1})) or ``authors_softmax`` (softmax of the raw
+    weights / ``rdc_temperature`` over each ray's samples, no escaped mass, as the authors' code)."""
+    rdc_temperature: float = 1.0
+    """Temperature of the ``authors_softmax`` variant."""
     lambda_sad: float = 10.0
     """SAD weight (0 = off)."""
     lambda_kl: float = 10.0
