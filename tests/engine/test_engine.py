@@ -203,3 +203,14 @@ def test_segment_affinity_matrix_is_the_cosine_similarity_of_segment_means():
     sem2 = torch.tensor([[1.0, 1.0, 0], [1.0, 1.0, 0], [0, 1.0, 0], [0, 1.0, 0], [0.0, 0.0, 0.0]])
     _, B = segment_affinity_matrix(sem2, seg)
     assert B[0, 1] == pytest.approx(1 / 2**0.5, abs=1e-6)
+
+
+def test_epochs_set_the_run_length():
+    from radocc.engine.run import steps_for_epochs
+
+    assert steps_for_epochs(28130, 24, 4, 8) == 24 * 879  # Occ3D train on 8 GPUs x 4: drop the partial batch
+    assert steps_for_epochs(48, 2, 1, 1) == 96
+    with pytest.raises(ValueError, match="do not fill one batch"):
+        steps_for_epochs(3, 1, 4, 1)
+    for preset in ("r50", "swinb"):
+        assert load_config(preset).train.epochs == 24

@@ -72,6 +72,15 @@ def build_model(cfg: ModelConfig, stage: str, state: dict | None = None, where: 
     return model.eval()
 
 
+def steps_for_epochs(samples: int, epochs: int, batch_size: int, world: int) -> int:
+    """Optimizer steps of ``epochs`` passes over ``samples`` with ``batch_size`` per process (last
+    partial batch dropped)."""
+    per_epoch = samples // (batch_size * world)
+    if per_epoch == 0:
+        raise ValueError(f"{samples} training samples do not fill one batch of {batch_size} on {world} process(es)")
+    return epochs * per_epoch
+
+
 def check_samples(dataset) -> list[tuple[str, str]]:
     """Load every sample of ``dataset`` once; ``[(sample token, reason)]`` for those that fail (the
     reason names the file). Training runs this first so it never trains on a bad sample silently."""
@@ -141,14 +150,14 @@ def _atomic_checkpoint_io():
     return AtomicCheckpointIO()
 
 
-def class_weights(index: str, cfg: ModelConfig, split: str = "train") -> torch.Tensor:
+def class_weights(index: str | dict, cfg: ModelConfig, split: str = "train") -> torch.Tensor:
     """w_c = 1 / log(n_c + e), n_c = voxels of class c inside the loss mask over ``split``; mean 1."""
     import math
 
     from radocc.data.index import load_index
     from radocc.data.io import load_labels
 
-    idx = load_index(index)
+    idx = load_index(index) if not isinstance(index, dict) else index
     counts = torch.zeros(cfg.student.num_classes, dtype=torch.float64)
     shape = cfg.grid.build().shape
     for rec in idx["splits"][split]:
@@ -193,7 +202,6 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
             raise ValueError(f"{teacher_ckpt}: teacher grid/classes {tcfg.grid}/{tcfg.student.num_classes} do not match "
                              f"the student's {cfg.grid}/{cfg.student.num_classes}")
         teacher = build_model(tcfg, "teacher", tstate, where=str(teacher_ckpt))
-    module = OccupancyModule(cfg, stage, teacher, class_weight=class_weights(index, cfg) if t.class_balance else None)
     dcfg = data_config(cfg, stage, segments=stage == "distill" and t.lambda_sad > 0)
     from radocc.data.index import load_index
 
@@ -208,6 +216,11 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
         drop = {tok for tok, _ in bad}
         idx = dict(idx, splits=dict(idx["splits"], train=[r for r in idx["splits"]["train"] if r["token"] not in drop]))
     ds = OccDataset(idx, "train", dcfg, train=True, seed=t.seed)
+    if t.epochs > 0:
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(
+            t, max_steps=steps_for_epochs(len(ds), t.epochs, t.batch_size, devices * num_nodes)))
+        t = cfg.train  # the checkpoint records the resolved length
+    module = OccupancyModule(cfg, stage, teacher, class_weight=class_weights(idx, cfg) if t.class_balance else None)
     last = out / "last.ckpt"
     start = 0
     if resume and last.exists():

@@ -87,7 +87,10 @@ class TrainConfig:
     step_at: float = 0.8
     """Fraction of the run where the step decay happens."""
     max_steps: int = 1000
-    """Training iterations."""
+    """Training iterations (ignored when ``epochs`` > 0)."""
+    epochs: int = 0
+    """If > 0: train this many passes over the training split, max_steps = epochs x
+    floor(samples / (batch_size x processes)) (paper presets: 24)."""
     batch_size: int = 1
     """Samples per step and process."""
     workers: int = 2
