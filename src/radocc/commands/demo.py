@@ -13,21 +13,10 @@ import time
 from pathlib import Path
 
 
-def _done(ckpt: Path, steps: int) -> bool:
-    if not ckpt.exists():
-        return False
-    import torch
-
-    try:
-        return int(torch.load(ckpt, map_location="cpu", weights_only=True).get("global_step", -1)) >= steps
-    except Exception:
-        return False
-
-
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from radocc.commands.ablate import ensure_eval, ensure_run, load_variants
+    from radocc.commands.ablate import _done, ensure_eval, ensure_run, load_variants
     from radocc.data.index import build_index
     from radocc.data.synth import VERSION, synthesize
     from radocc.engine.run import evaluate, results_table, train
