@@ -106,7 +106,6 @@ class StepSampler(torch.utils.data.Sampler):
         if n == 0:
             raise ValueError("the training split is empty")
         self.n, self.seed, self.batch, self.total, self.start = n, seed, batch_size, total_steps, start_step
-        self.step_source = None  # e.g. lambda: trainer.global_step; read when an epoch's iteration starts
 
     def _world(self) -> tuple[int, int]:
         import torch.distributed as dist
@@ -121,8 +120,7 @@ class StepSampler(torch.utils.data.Sampler):
     def __iter__(self):
         rank, world = self._world()
         perms: dict[int, list[int]] = {}
-        start = self.step_source() if self.step_source is not None else self.start
-        for step in range(start, self.total):
+        for step in range(self.start, self.total):
             for j in range(self.batch):
                 k = (step * world + rank) * self.batch + j
                 e = k // self.n
@@ -235,7 +233,6 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
                         logger=[CSVLogger(out, name="logs"), TensorBoardLogger(out, name="tb")], enable_progress_bar=progress,
                         log_every_n_steps=max(1, min(10, t.max_steps // 2)), enable_model_summary=False, num_sanity_val_steps=0, deterministic=False,
                         plugins=[_atomic_checkpoint_io()], use_distributed_sampler=False, max_epochs=-1)
-    sampler.step_source = lambda: trainer.global_step  # after skipped (non-finite) steps, a new pass goes on from here
     trainer.fit(module, loader, ckpt_path=str(last) if resume and last.exists() else None)
     trainer.save_checkpoint(last, weights_only=False)  # with optimizer state, for --resume
     return last
@@ -273,6 +270,7 @@ def evaluate(ckpt: str | Path, index: str, split: str = "val", eval_mask: str | 
     grid = cfg.grid.build()
     occ, seg = OccupancyMetric(), LidarSegMetric()
     ray = RayIoU(grid) if rayiou else None
+    bound = min(-grid.lower[0], grid.upper[0], -grid.lower[1], grid.upper[1]) - 1.0  # RayIoU origins kept inside
     for i in tqdm(range(rank, len(ds), world), desc=f"eval {split}", disable=not progress or rank != 0):
         batch = collate([ds[i]])
         if tta:
@@ -284,7 +282,6 @@ def evaluate(ckpt: str | Path, index: str, split: str = "val", eval_mask: str | 
         if "lidarseg_points" in batch:
             seg.update(predict_at_points(logits[0], batch["lidarseg_points"][0], grid), batch["lidarseg_labels"][0])
         if ray is not None:
-            bound = min(-grid.lower[0], grid.upper[0], -grid.lower[1], grid.upper[1]) - 1.0
             ray.update(pred[0], batch["semantics"][0], scene_lidar_origins(records, i, xy_bound=bound))
     occ.all_reduce()
     seg.all_reduce()
