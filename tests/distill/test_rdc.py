@@ -76,3 +76,29 @@ def test_finite_with_zero_weights_free_volumes_and_fp16():
     assert torch.isfinite(half) and half.dtype == torch.float32
     # rays without samples do not count; no samples at all gives 0
     assert rdc_loss(torch.zeros(0), torch.ones(3), torch.zeros(0), torch.ones(3), torch.zeros(0, dtype=torch.long)).item() == 0.0
+
+
+def test_bin_reduction_is_the_mean_over_ray_bin_terms():
+    """``reduction="bin"``: each ray's KL / its bin count, i.e. F.kl_div(reduction="mean") per ray."""
+    import torch.nn.functional as F
+
+    wt, et, ws, es = _pair()
+    p = [torch.tensor([0.1, 0.6, 0.2, 0.1]), torch.tensor([0.0, 0.5, 0.3, 0.2])]
+    q = [torch.tensor([0.3, 0.3, 0.2, 0.2]), torch.tensor([0.2, 0.2, 0.2, 0.4])]
+    expected = sum(F.kl_div(qi.log(), pi, reduction="mean") for pi, qi in zip(p, q)) / 2
+    got = rdc_loss(wt, et, ws, es, RAY, smoothing=0.0, reduction="bin")
+    assert got.item() == pytest.approx(expected.item(), rel=1e-6)
+    assert got.item() == pytest.approx(rdc_loss(wt, et, ws, es, RAY, smoothing=0.0).item() / 4, rel=1e-6)
+    # rays of different lengths: each is divided by its own N + 1
+    ray = torch.tensor([0, 0, 0, 0, 0, 1])
+    per_ray = torch.stack([rdc_loss(wt[:5], et[:1], ws[:5], es[:1], torch.zeros(5, dtype=torch.long), smoothing=0.0) / 6,
+                           rdc_loss(wt[5:], et[1:], ws[5:], es[1:], torch.zeros(1, dtype=torch.long), smoothing=0.0) / 2])
+    got = rdc_loss(wt, et, ws, es, ray, smoothing=0.0, reduction="bin")
+    assert got.item() == pytest.approx(per_ray.mean().item(), rel=1e-6)
+    # the authors' form: softmax over the N samples, mean over N (mmdet's KD loss, .mean(1))
+    soft = RDCLoss("authors_softmax", reduction="bin")(wt, et, ws, es, RAY)
+    full = RDCLoss("authors_softmax")(wt, et, ws, es, RAY)
+    assert soft.item() == pytest.approx(full.item() / 3, rel=1e-6)
+    with pytest.raises(ValueError, match="kl reduction"):
+        rdc_loss(wt, et, ws, es, RAY, reduction="sum")
+

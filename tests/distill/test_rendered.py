@@ -78,3 +78,28 @@ def test_rays_restricted_to_a_pixel_mask_and_kept_renders():
     rd(_logits(0, 1), _logits(1, 1), K, T, (H, W), segments=seg, pixel_mask=mask)
     assert len(rd.last.rays) == 40 and (rd.last.rays.view == 2).all()
     assert rd.last.teacher.weights.shape == rd.last.student.weights.shape
+
+
+def test_bin_reduction_divides_rdc_by_bins_and_kl_by_classes():
+    from radocc.distill import rdc_loss, semantic_kl_loss
+
+    K, T, seg = _batch()
+    t, s = _logits(0), _logits(1)
+    kw = dict(segments=seg)
+    ray_mean = RenderedDistillation(GRID, num_rays=500, keep_renders=True)
+    a = ray_mean(t, s, K, T, (H, W), generator=torch.Generator().manual_seed(4), **kw)
+    per_bin = RenderedDistillation(GRID, num_rays=500, kl_reduction="bin", keep_renders=True)
+    b = per_bin(t, s, K, T, (H, W), generator=torch.Generator().manual_seed(4), **kw)
+    assert b["loss_sad"].item() == pytest.approx(a["loss_sad"].item(), rel=1e-6)  # SAD has no bins
+    assert b["loss_kl"].item() == pytest.approx(a["loss_kl"].item() / 17, rel=1e-5)
+    # RDC: the same rays and samples, each ray's KL divided by its own N + 1
+    r = per_bin.last
+    idx = r.teacher.samples.ray_indices
+    args = (r.teacher.weights, r.teacher.escaped, r.student.weights, r.student.escaped, idx, len(r.rays))
+    assert a["loss_rdc"].item() == pytest.approx(100 * rdc_loss(*args).item(), rel=1e-5)
+    assert b["loss_rdc"].item() == pytest.approx(100 * rdc_loss(*args, reduction="bin").item(), rel=1e-5)
+    counts = torch.bincount(idx, minlength=len(r.rays))
+    assert counts.max() > counts[counts > 0].min()  # rays of different lengths
+    assert b["loss_rdc"].item() < a["loss_rdc"].item() / (counts.min().item() + 1) + 1e-6
+    with pytest.raises(ValueError, match="kl_reduction"):
+        RenderedDistillation(GRID, kl_reduction="sum")

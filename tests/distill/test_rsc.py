@@ -88,3 +88,15 @@ def test_gradient_reaches_the_student_only():
     ss = torch.randn(10, 4, requires_grad=True)
     rsc_loss(st, ss, torch.arange(10) % 3, torch.zeros(10, dtype=torch.long)).backward()
     assert st.grad is None and ss.grad.abs().sum() > 0
+
+
+def test_semantic_kl_bin_reduction_equals_torch_kl_div_mean():
+    from radocc.distill import SemanticKLLoss
+
+    torch.manual_seed(3)
+    st, ss = torch.randn(30, 17), torch.randn(30, 17)
+    expected = F.kl_div(F.log_softmax(ss, -1), F.softmax(st, -1), reduction="mean")
+    assert semantic_kl_loss(st, ss, "bin").item() == pytest.approx(expected.item(), rel=1e-5)
+    assert SemanticKLLoss("bin")(st, ss).item() == pytest.approx(semantic_kl_loss(st, ss).item() / 17, rel=1e-5)
+    with pytest.raises(ValueError, match="kl reduction"):
+        semantic_kl_loss(st, ss, "sum")

@@ -8,7 +8,7 @@ from radocc.distill.baselines import (
     prob_kd_loss,
     silog_loss,
 )
-from radocc.distill.rdc import RDC_VARIANTS, RDCLoss, rdc_loss
+from radocc.distill.rdc import KL_REDUCTIONS, RDC_VARIANTS, RDCLoss, rdc_loss
 from radocc.distill.rendered import DistillRenders, RenderedDistillation
 from radocc.distill.rsc import (
     RSCLoss,
@@ -22,7 +22,7 @@ from radocc.distill.rsc import (
 )
 
 __all__ = [
-    "rdc_loss", "RDCLoss", "RDC_VARIANTS", "sad_loss", "SADLoss", "semantic_kl_loss", "SemanticKLLoss",
+    "rdc_loss", "RDCLoss", "RDC_VARIANTS", "KL_REDUCTIONS", "sad_loss", "SADLoss", "semantic_kl_loss", "SemanticKLLoss",
     "rsc_loss", "RSCLoss", "segment_embeddings", "segment_affinity", "prob_kd_loss", "ProbKDLoss",
     "feature_kd_loss", "FeatureKDLoss", "BEVDistillLoss", "silog_loss", "SILogLoss",
     "RenderedDistillation", "DistillRenders",

@@ -16,9 +16,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["rdc_loss", "RDCLoss", "RDC_VARIANTS"]
+__all__ = ["rdc_loss", "RDCLoss", "RDC_VARIANTS", "KL_REDUCTIONS"]
 
 RDC_VARIANTS = ("kl", "authors_softmax")
+KL_REDUCTIONS = ("ray", "bin")
 
 
 def _segment_sum(values: Tensor, ray_indices: Tensor, num_rays: int) -> Tensor:
@@ -35,6 +36,7 @@ def rdc_loss(
     variant: str = "kl",
     temperature: float = 1.0,
     smoothing: float = 1e-6,
+    reduction: str = "ray",
 ) -> Tensor:
     """KL(teacher || student) between ray termination distributions, averaged over rays.
 
@@ -48,11 +50,18 @@ def rdc_loss(
             samples, no escaped mass, as the authors' public code does.
         temperature: only for ``"authors_softmax"``.
         smoothing: uniform mixing weight of both distributions (see module docstring).
+        reduction: ``"ray"`` (DESIGN.md: the mean over rays of each ray's KL) or ``"bin"``: each
+            ray's KL divided by its number of bins (N + 1, or N for ``"authors_softmax"``) before the
+            mean, i.e. the mean over all (ray, bin) terms, as ``F.kl_div(reduction="mean")`` and
+            mmdet's ``KnowledgeDistillationKLDivLoss`` (``.mean(1)``) compute it in the authors' code.
+            The paper's loss weights were set with that convention.
     Returns:
         () scalar, the mean over rays that have at least one sample (0 if none has).
     """
     if variant not in RDC_VARIANTS:
         raise ValueError(f"rdc variant must be one of {RDC_VARIANTS}, got {variant!r}")
+    if reduction not in KL_REDUCTIONS:
+        raise ValueError(f"kl reduction must be one of {KL_REDUCTIONS}, got {reduction!r}")
     r = escaped_teacher.shape[0] if num_rays is None else num_rays
     if weights_teacher.shape != weights_student.shape or weights_teacher.dim() != 1:
         raise ValueError(
@@ -83,18 +92,24 @@ def rdc_loss(
         log_p = zt - log_nt[ray_indices]
         log_q = zs - log_ns[ray_indices]
         kl = _segment_sum(torch.exp(log_p) * (log_p - log_q), ray_indices, r)
+    if reduction == "bin":
+        kl = kl / (counts + (1 if variant == "kl" else 0)).clamp(min=1).to(kl.dtype)
     return (kl * has).sum() / n_valid
 
 
 class RDCLoss(nn.Module):
     """Module wrapper of :func:`rdc_loss`."""
 
-    def __init__(self, variant: str = "kl", temperature: float = 1.0, smoothing: float = 1e-6) -> None:
+    def __init__(self, variant: str = "kl", temperature: float = 1.0, smoothing: float = 1e-6,
+                 reduction: str = "ray") -> None:
         super().__init__()
         if variant not in RDC_VARIANTS:
             raise ValueError(f"rdc variant must be one of {RDC_VARIANTS}, got {variant!r}")
-        self.variant, self.temperature, self.smoothing = variant, temperature, smoothing
+        if reduction not in KL_REDUCTIONS:
+            raise ValueError(f"kl reduction must be one of {KL_REDUCTIONS}, got {reduction!r}")
+        self.variant, self.temperature, self.smoothing, self.reduction = variant, temperature, smoothing, reduction
 
     def forward(self, weights_teacher, escaped_teacher, weights_student, escaped_student, ray_indices):
         return rdc_loss(weights_teacher, escaped_teacher, weights_student, escaped_student, ray_indices,
-                        variant=self.variant, temperature=self.temperature, smoothing=self.smoothing)
+                        variant=self.variant, temperature=self.temperature, smoothing=self.smoothing,
+                        reduction=self.reduction)

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from radocc.distill.baselines import silog_loss
-from radocc.distill.rdc import RDC_VARIANTS, rdc_loss
+from radocc.distill.rdc import KL_REDUCTIONS, RDC_VARIANTS, rdc_loss
 from radocc.distill.rsc import sad_loss, semantic_kl_loss
 from radocc.ops import (
     RenderOutput,
@@ -52,6 +52,9 @@ class RenderedDistillation(nn.Module):
             a weight of 0 switches that loss off.
         lambda_silog: weight of RDC(-), SILog on rendered depth (off by default).
         rdc_variant, rdc_temperature: see :func:`radocc.distill.rdc_loss`.
+        kl_reduction: ``"ray"`` (each KL averaged over rays, DESIGN.md) or ``"bin"`` (also divided by
+            the number of bins: N + 1 for RDC, C for the semantic KL; the authors' code's convention,
+            under which the paper's weights were chosen). See :func:`radocc.distill.rdc_loss`.
         free_index: channel of the free class.
     """
 
@@ -68,6 +71,7 @@ class RenderedDistillation(nn.Module):
         lambda_silog: float = 0.0,
         rdc_variant: str = "kl",
         rdc_temperature: float = 1.0,
+        kl_reduction: str = "ray",
         early_stop_eps: float = 1e-4,
         free_index: int = -1,
         keep_renders: bool = False,
@@ -77,6 +81,8 @@ class RenderedDistillation(nn.Module):
             raise ValueError(f"density_mode must be one of {DENSITY_MODES}, got {density_mode!r}")
         if rdc_variant not in RDC_VARIANTS:
             raise ValueError(f"rdc_variant must be one of {RDC_VARIANTS}, got {rdc_variant!r}")
+        if kl_reduction not in KL_REDUCTIONS:
+            raise ValueError(f"kl_reduction must be one of {KL_REDUCTIONS}, got {kl_reduction!r}")
         if num_rays <= 0:
             raise ValueError(f"num_rays must be positive, got {num_rays}")
         for name, value in (("lambda_rdc", lambda_rdc), ("lambda_sad", lambda_sad), ("lambda_kl", lambda_kl),
@@ -86,7 +92,7 @@ class RenderedDistillation(nn.Module):
         self.grid, self.num_rays, self.sampler, self.step_size = grid, num_rays, sampler, step_size
         self.density_mode, self.free_index, self.early_stop_eps = density_mode, free_index, early_stop_eps
         self.lambda_rdc, self.lambda_sad, self.lambda_kl, self.lambda_silog = lambda_rdc, lambda_sad, lambda_kl, lambda_silog
-        self.rdc_variant, self.rdc_temperature = rdc_variant, rdc_temperature
+        self.rdc_variant, self.rdc_temperature, self.kl_reduction = rdc_variant, rdc_temperature, kl_reduction
         self.keep_renders = keep_renders
         self.last: DistillRenders | None = None
 
@@ -145,7 +151,7 @@ class RenderedDistillation(nn.Module):
         if self.lambda_rdc > 0:
             losses["loss_rdc"] = self.lambda_rdc * rdc_loss(
                 teacher.weights, teacher.escaped, student.weights, student.escaped, samples.ray_indices,
-                len(rays), self.rdc_variant, self.rdc_temperature,
+                len(rays), self.rdc_variant, self.rdc_temperature, reduction=self.kl_reduction,
             )
         seg_ids = None
         if segments is not None:
@@ -154,7 +160,7 @@ class RenderedDistillation(nn.Module):
         if self.lambda_sad > 0:
             losses["loss_sad"] = self.lambda_sad * sad_loss(teacher.semantics, student.semantics, seg_ids, bi * n + vi)
         if self.lambda_kl > 0:
-            losses["loss_kl"] = self.lambda_kl * semantic_kl_loss(teacher.semantics, student.semantics)
+            losses["loss_kl"] = self.lambda_kl * semantic_kl_loss(teacher.semantics, student.semantics, self.kl_reduction)
         if self.lambda_silog > 0:
             losses["loss_silog"] = self.lambda_silog * silog_loss(teacher.depth, student.depth, teacher.escaped < 0.5)
         self.last = DistillRenders(rays, teacher, student, seg_ids) if self.keep_renders else None

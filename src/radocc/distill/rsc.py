@@ -87,13 +87,20 @@ def sad_loss(
     return torch.stack(losses).mean()
 
 
-def semantic_kl_loss(semantics_teacher: Tensor, semantics_student: Tensor) -> Tensor:
-    """KL(softmax S^T || softmax S^S) over classes, averaged over rays. (R, C) each -> ()."""
+def semantic_kl_loss(semantics_teacher: Tensor, semantics_student: Tensor, reduction: str = "ray") -> Tensor:
+    """KL(softmax S^T || softmax S^S) over classes, averaged over rays. (R, C) each -> ().
+
+    ``reduction="bin"`` divides by C as well (the mean over all (ray, class) terms, as
+    ``F.kl_div(reduction="mean")`` in the authors' code); ``"ray"`` is DESIGN.md's per-ray mean.
+    """
+    if reduction not in ("ray", "bin"):
+        raise ValueError(f"kl reduction must be one of ('ray', 'bin'), got {reduction!r}")
     log_p = F.log_softmax(semantics_teacher.detach().float(), dim=-1)
     log_q = F.log_softmax(semantics_student.float(), dim=-1)
     if log_q.shape[0] == 0:
         return log_q.sum() * 0.0
-    return (log_p.exp() * (log_p - log_q)).sum(-1).mean()
+    kl = (log_p.exp() * (log_p - log_q)).sum(-1).mean()
+    return kl / log_q.shape[1] if reduction == "bin" else kl
 
 
 def rsc_loss(
@@ -119,8 +126,14 @@ class SADLoss(nn.Module):
 class SemanticKLLoss(nn.Module):
     """Module wrapper of :func:`semantic_kl_loss`."""
 
+    def __init__(self, reduction: str = "ray") -> None:
+        super().__init__()
+        if reduction not in ("ray", "bin"):
+            raise ValueError(f"kl reduction must be one of ('ray', 'bin'), got {reduction!r}")
+        self.reduction = reduction
+
     def forward(self, semantics_teacher, semantics_student):
-        return semantic_kl_loss(semantics_teacher, semantics_student)
+        return semantic_kl_loss(semantics_teacher, semantics_student, self.reduction)
 
 
 class RSCLoss(nn.Module):

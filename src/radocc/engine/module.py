@@ -97,7 +97,8 @@ class OccupancyModule(L.LightningModule):
             t = cfg.train
             self.distill = RenderedDistillation(cfg.grid.build(), num_rays=t.num_rays, lambda_rdc=t.lambda_rdc,
                                                 lambda_sad=t.lambda_sad, lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog,
-                                                rdc_variant=t.rdc_variant, rdc_temperature=t.rdc_temperature)
+                                                rdc_variant=t.rdc_variant, rdc_temperature=t.rdc_temperature,
+                                                kl_reduction=t.kl_reduction)
 
     def forward(self, batch: dict) -> dict:
         if self.stage == "teacher":

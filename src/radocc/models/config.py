@@ -120,6 +120,11 @@ class TrainConfig:
     weights / ``rdc_temperature`` over each ray's samples, no escaped mass, as the authors' code)."""
     rdc_temperature: float = 1.0
     """Temperature of the ``authors_softmax`` variant."""
+    kl_reduction: str = "ray"
+    """``ray``: RDC and rendered-semantics KL are each ray's KL averaged over rays (DESIGN.md);
+    ``bin``: each ray's KL is also divided by its number of bins (N + 1 samples, C classes), the
+    convention of the authors' code (``F.kl_div(reduction="mean")``, mmdet's KD loss), under which
+    the paper's weights 100 / 10 / 10 were chosen."""
     lambda_sad: float = 10.0
     """SAD weight (0 = off)."""
     lambda_kl: float = 10.0
