@@ -69,3 +69,21 @@ def test_ablate_runs_caches_and_tabulates(tmp_path, capsys):
     assert "rsc seed 0: the teacher changed" in third and "baseline seed 0: cached" in third
     summary = json.loads((tmp_path / "abl" / "ablation.json").read_text())
     assert summary["variants"]["baseline"]["seeds"] == [0, 1] and len(summary["variants"]["rsc"]["miou"]) == 2
+    # a variant that starts from another variant's run: that run is reused, the new one records init_from
+    ft = argparse.Namespace(**dict(vars(args), variants="baseline_ft", seeds="0"))
+    assert run(ft) == 0
+    fourth = capsys.readouterr().out
+    assert "baseline seed 0: cached" in fourth and "baseline_ft seed 0: training (" in fourth
+    meta = json.loads((tmp_path / "abl" / "runs" / "baseline_ft-s0" / "run.json").read_text())
+    assert json.loads(meta["config"])["train"]["init_from"] == str(tmp_path / "abl" / "runs" / "baseline-s0" / "last.ckpt")
+    assert run(ft) == 0 and "baseline_ft seed 0: cached" in capsys.readouterr().out
+
+
+def test_init_must_name_a_variant_without_its_own_init(tmp_path):
+    bad = tmp_path / "a.toml"
+    bad.write_text('[variants.a]\nstage = "baseline"\n[variants.b]\nstage = "distill"\ninit = "c"\n')
+    with pytest.raises(ValueError, match="init must name a variant"):
+        load_variants(bad)
+    bad.write_text('[variants.a]\nstage = "baseline"\ninit = "b"\n[variants.b]\nstage = "baseline"\ninit = "a"\n')
+    with pytest.raises(ValueError, match="init must name a variant"):
+        load_variants(bad)

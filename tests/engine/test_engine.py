@@ -81,6 +81,74 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
         assert 0 <= r["class_acc"] <= 100 and r["depth_err"] >= 0 and 0 <= r["escaped"] <= 1
         assert 0 <= r["entropy"] <= math.log(200)
     assert d["_rays"]["rays"] == 512
+    # radocc diagnose --balance: CE against itself is 1 / 1; a doubled weight doubles the ratio
+    from radocc.engine.diagnose import loss_balance
+
+    one = loss_balance(str(d_ckpt), str(t_ckpt), index, max_samples=1)
+    two = loss_balance(str(d_ckpt), str(t_ckpt), index, {"lambda_rdc": 200.0, "kl_reduction": "bin"}, max_samples=1)
+    assert set(one) == {"loss_occ", "loss_rdc", "loss_sad", "loss_kl"}
+    assert one["loss_occ"]["grad_ratio"] == pytest.approx(1.0) and one["loss_occ"]["cos_classes"] == pytest.approx(1.0)
+    assert two["loss_kl"]["grad_ratio"] == pytest.approx(one["loss_kl"]["grad_ratio"] / 17, rel=1e-4)
+    assert 0 < two["loss_rdc"]["grad_ratio"] < 2 * one["loss_rdc"]["grad_ratio"]
+
+
+def test_init_from_starts_a_run_from_a_trained_student(world, tmp_path):
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=2))
+    index = str(world / "index.json")
+    first = train(cfg, index, "baseline", tmp_path / "a", progress=False)
+    # lr 0: the weights after 2 more steps are exactly the initial checkpoint's (BN statistics aside)
+    still = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, init_from=str(first), lr=0.0))
+    second = train(still, index, "baseline", tmp_path / "b", progress=False)
+    a, b = load_checkpoint(first)[2], load_checkpoint(second)[2]
+    params = [k for k in a if not any(s in k for s in ("running_", "num_batches"))]
+    assert params and all(torch.equal(a[k], b[k]) for k in params)
+    fresh = train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lr=0.0)), index, "baseline", tmp_path / "c",
+                  progress=False)
+    assert not all(torch.equal(a[k], load_checkpoint(fresh)[2][k]) for k in params)
+    # a teacher checkpoint cannot start a student
+    t_ckpt = train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=1)), index, "teacher",
+                   tmp_path / "t", progress=False)
+    wrong = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, init_from=str(t_ckpt)))
+    with pytest.raises(ValueError, match="init_from is a 'teacher' checkpoint"):
+        train(wrong, index, "baseline", tmp_path / "d", progress=False)
+
+
+def test_distill_start_leaves_the_first_steps_to_the_baseline(world, tmp_path):
+    from lightning.pytorch.callbacks import Callback
+
+    class Grab(Callback):
+        state = None
+
+        def on_train_batch_end(self, trainer, pl_module, *args):
+            if trainer.global_step == 2:
+                self.state = {k: v.detach().clone() for k, v in pl_module.model.state_dict().items()}
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=4, distill_start=0.5))
+    index = str(world / "index.json")
+    t_ckpt = train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=1)), index, "teacher",
+                   tmp_path / "t", progress=False)
+    gb, gd = Grab(), Grab()
+    train(cfg, index, "baseline", tmp_path / "b", progress=False, callbacks=[gb])
+    train(cfg, index, "distill", tmp_path / "d", teacher_ckpt=str(t_ckpt), progress=False, callbacks=[gd])
+    # the first half is the baseline's own run, bit for bit (the teacher's construction draws no numbers)
+    assert gb.state and all(torch.equal(gb.state[k], gd.state[k]) for k in gb.state)
+    import csv
+
+    rows = list(csv.DictReader(open(next((tmp_path / "d").rglob("metrics.csv")))))
+    logged = [int(r["step"]) for r in rows if r.get("train/loss_rdc")]
+    assert logged and min(logged) >= 2
+    with pytest.raises(ValueError, match="distill_start must be in"):
+        OccupancyModule(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, distill_start=1.0)), "distill",
+                        load_and_build_teacher(t_ckpt))
+
+
+def load_and_build_teacher(path):
+    from radocc.engine.run import build_model
+
+    tcfg, _, state = load_checkpoint(path)
+    return build_model(tcfg, "teacher", state)
 
 
 def test_loss_falls_when_each_stage_fits_one_batch(world):

@@ -28,6 +28,10 @@ def load_variants(path: str | Path) -> tuple[dict, dict]:
         if v.get("stage") not in ("baseline", "distill"):
             raise ValueError(f"{path}: variant {name!r}: stage must be 'baseline' or 'distill', got {v.get('stage')!r}")
         _build(TrainConfig, dict(v.get("train", {})), f"{path}:variants.{name}.train")
+        if "init" in v:
+            if v["init"] not in variants or "init" in variants[v["init"]]:
+                raise ValueError(f"{path}: variant {name!r}: init must name a variant without an init of its own, "
+                                 f"got {v['init']!r}")
     groups = data.get("groups", {})
     for g, names in groups.items():
         bad = [n for n in names if n not in variants]
@@ -56,6 +60,14 @@ def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
     if train.get("segments") == "slic":
         train["segments"] = str(world / "segments-slic")
     return dataclasses.replace(base, train=_build(TrainConfig, train, "variant"))
+
+
+def with_init(variant: dict, seed: int, out: Path) -> dict:
+    """The variant with ``init = "<other>"`` resolved to [train] init_from = OUT/runs/<other>-s<seed>/last.ckpt."""
+    if "init" not in variant:
+        return variant
+    init_ckpt = out / "runs" / f"{variant['init']}-s{seed}" / "last.ckpt"
+    return dict(variant, train=dict(variant.get("train", {}), init_from=str(init_ckpt)))
 
 
 def ensure_slic(world: Path) -> Path:
@@ -92,12 +104,20 @@ def teacher_stamp(teacher: Path) -> str:
 
 
 def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Path, out: Path, teacher: Path,
-               prefix: str = "", progress: bool = True) -> dict:
+               prefix: str = "", progress: bool = True, variants: dict | None = None) -> dict:
     """Train ``OUT/runs/<name>-s<seed>`` unless a finished run with the same resolved config is
-    cached; returns its ``run.json`` (config, seed, training seconds, evaluations)."""
+    cached; returns its ``run.json`` (config, seed, training seconds, evaluations). A variant with
+    ``init = "<other>"`` starts from the other variant's run of the same seed (trained first if absent)."""
     from radocc.engine.run import train
 
     run_dir = out / "runs" / f"{name}-s{seed}"
+    init_stamp = ""
+    if "init" in variant:
+        if variants is None or variant["init"] not in variants:
+            raise ValueError(f"variant {name!r}: init {variant.get('init')!r} is not a known variant")
+        ensure_run(base, variant["init"], variants[variant["init"]], seed, steps, world, out, teacher, prefix, progress)
+        variant = with_init(variant, seed, out)
+        init_stamp = "|init " + teacher_stamp(Path(variant["train"]["init_from"]))
     cfg = variant_config(base, variant, seed, steps, world)
     if cfg.train.segments.endswith("segments-slic") and variant["stage"] == "distill":
         ensure_slic(world)
@@ -106,6 +126,8 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     ckpt = run_dir / "last.ckpt"
     stamp = teacher_stamp(teacher) if variant["stage"] == "distill" else None
+    if init_stamp:
+        stamp = (stamp or "") + init_stamp
     if same_config(meta.get("config"), cfg) and _done(ckpt, steps):
         legacy = "teacher_stamp" not in meta and meta.get("teacher", str(teacher)) == str(teacher)  # cached before stamps
         if meta.get("teacher_stamp") == stamp or legacy:
@@ -206,10 +228,10 @@ def run(args: argparse.Namespace) -> int:
         if args.cached_only:
             mp = out / "runs" / f"{name}-s{seed}" / "run.json"
             if not mp.exists() or not same_config(json.loads(mp.read_text()).get("config"),
-                                                  variant_config(base, variants[name], seed, steps, world)):
+                                                  variant_config(base, with_init(variants[name], seed, out), seed, steps, world)):
                 continue
         meta = ensure_run(base, name, variants[name], seed, steps, world, out, teacher, f"[{k + 1}/{len(plan)}] ",
-                          progress=not args.quiet)
+                          progress=not args.quiet, variants=variants)
         r = ensure_eval(meta, out / "runs" / f"{name}-s{seed}", eval_index, args.split)
         print(f"    mIoU {r['miou']:.2f}  lidarseg {r['lidarseg_miou']:.2f}", flush=True)
     # the table over every cached run of the chosen variants (seeds not asked for this time included)
@@ -221,7 +243,8 @@ def run(args: argparse.Namespace) -> int:
             meta = json.loads(meta_path.read_text())
             if meta.get("variant") != name or key not in meta.get("evals", {}):
                 continue
-            if not same_config(meta.get("config"), variant_config(base, variants[name], meta["seed"], steps, world)):
+            if not same_config(meta.get("config"), variant_config(base, with_init(variants[name], meta["seed"], out),
+                                                                  meta["seed"], steps, world)):
                 continue  # a run of another preset or length: not comparable
             cost += meta.get("train_seconds", 0.0) + meta["evals"][key].get("eval_seconds", 0.0)
             rows.setdefault(name, []).append(dict(meta["evals"][key], seed=meta["seed"]))

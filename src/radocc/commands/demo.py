@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         left = ["baseline", "distill"][k:]
         meta = ensure_run(cfg, variant, variants[variant], args.seed, steps, world, out, teacher,
-                          f"[{k + 3}/5] {name}: ")
+                          f"[{k + 3}/5] {name}: ", variants=variants)
         if time.perf_counter() - t0 > 60:
             stages.append((f"train {name} ({variant})", time.perf_counter() - t0))
             per_unit = stages[-1][1] / steps / weight[left[0]]

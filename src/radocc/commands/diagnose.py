@@ -9,9 +9,23 @@ from pathlib import Path
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from radocc.engine.diagnose import diagnose, diagnose_table
+    from radocc.engine.diagnose import balance_table, diagnose, diagnose_table, loss_balance
 
     torch.set_num_threads(args.threads)
+    if args.balance:
+        if len(args.ckpt) != 2:
+            raise ValueError("--balance takes two --ckpt: NAME=STUDENT and the --teacher NAME=TEACHER")
+        pairs = dict(item.split("=", 1) for item in args.ckpt if "=" in item)
+        if args.teacher not in pairs or len(pairs) != 2:
+            raise ValueError(f"--balance needs --ckpt {args.teacher}=TEACHER and one student NAME=PATH")
+        name = next(n for n in pairs if n != args.teacher)
+        overrides = _train_overrides(args.set or [])
+        res = loss_balance(pairs[name], pairs[args.teacher], args.data, overrides, max_samples=args.samples)
+        print(balance_table(res, f"{name}: gradient of each loss term at the logits ({args.samples} training samples"
+                                 f"{', ' + ', '.join(args.set) if args.set else ''})"))
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=1))
+        return 0
     ckpts = {}
     for item in args.ckpt:
         if "=" not in item:
@@ -25,6 +39,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_overrides(items: list[str]) -> dict:
+    """``["lambda_rdc=1", "kl_reduction=bin"]`` -> typed [train] overrides; unknown keys refused."""
+    import dataclasses
+
+    from radocc.models.config import TrainConfig
+
+    types = {f.name: f.type for f in dataclasses.fields(TrainConfig)}
+    out = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or key not in types:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE with KEY a [train] field")
+        kind = types[key] if isinstance(types[key], str) else types[key].__name__
+        out[key] = {"float": float, "int": int, "bool": lambda v: v.lower() in ("1", "true", "yes")}.get(kind, str)(value)
+    return out
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("diagnose", help="is the teacher's knowledge reaching the student? rendered-ray statistics")
     p.add_argument("--ckpt", action="append", required=True, help="NAME=PATH, repeated (one must be the --teacher name)")
@@ -35,4 +66,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", default=None)
+    p.add_argument("--balance", action="store_true",
+                   help="instead: each loss term's gradient at the student's logits vs the CE's, on training samples")
+    p.add_argument("--set", action="append", help="with --balance: a [train] override KEY=VALUE, repeated")
     p.set_defaults(func=run)

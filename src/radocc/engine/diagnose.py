@@ -98,3 +98,67 @@ def diagnose_table(res: dict) -> str:
         lines.append(f"| {name} | {r['depth_err']:.2f} | {r['class_acc']:.1f} | {r['entropy']:.2f} | {r['kl_to_teacher']:.3f} | "
                      f"{r['escaped']:.3f} |")
     return "\n".join(lines) + "\n"
+
+
+def loss_balance(student: str, teacher: str, index: str, train_overrides: dict | None = None, max_samples: int = 4,
+                 seed: int = 0) -> dict[str, dict[str, float]]:
+    """Are the loss scales sane? Each loss term's gradient at the student's logits, against the
+    occupancy CE's, on augmented training batches of ``index``.
+
+    The student checkpoint gives the model and (with ``train_overrides`` applied, e.g.
+    ``{"kl_reduction": "bin", "lambda_rdc": 1.0}``) the distillation settings; every term is taken
+    with its weight. Per term: ``loss`` (weighted value), ``grad_ratio`` = |dL/dz| / |dL_occ/dz| over
+    the whole logit volume z, and ``cos_classes`` = cosine between its gradient and the CE's on the
+    non-free class logits (how much it pushes the classes the way the labels do). Averaged over the
+    samples. The ratio, not the loss value, says which term drives training: gradient clipping
+    scales all terms together, so a term with ratio 100 leaves the CE ~1% of every update.
+    """
+    import dataclasses
+
+    import torch.nn.functional as F
+
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.distill import RenderedDistillation
+    from radocc.engine.module import camera_inputs, occupancy_loss, predict_logits, select_mask
+    from radocc.engine.run import build_model, data_config, load_checkpoint
+
+    scfg, sstage, sstate = load_checkpoint(student)
+    tcfg, tstage, tstate = load_checkpoint(teacher)
+    if tstage != "teacher":
+        raise ValueError(f"{teacher}: is a {tstage!r} checkpoint, not a teacher")
+    t = dataclasses.replace(scfg.train, **(train_overrides or {}))
+    smodel = build_model(scfg, sstage, sstate, where=str(student)).eval()
+    tmodel = build_model(tcfg, "teacher", tstate, where=str(teacher)).eval()
+    grid = scfg.grid.build()
+    rd = RenderedDistillation(grid, num_rays=t.num_rays, lambda_rdc=t.lambda_rdc, lambda_sad=t.lambda_sad,
+                              lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog, rdc_variant=t.rdc_variant,
+                              rdc_temperature=t.rdc_temperature, kl_reduction=t.kl_reduction)
+    ds = OccDataset(index, "train", data_config(scfg, "distill", segments=t.lambda_sad > 0), train=True, seed=seed)
+    picks = torch.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().long().tolist()
+    sums: dict[str, dict[str, float]] = {}
+    for j, i in enumerate(picks):
+        batch = collate([ds[(1, i)]])
+        with torch.no_grad():
+            tz = predict_logits(tmodel, "teacher", batch)
+            z0 = smodel(**camera_inputs(batch))["logits"]
+        z = z0.detach().requires_grad_()
+        terms = {"loss_occ": occupancy_loss(z, batch["semantics"], select_mask(batch, t.loss_mask), None)}
+        terms.update(rd(tz, z, batch["K"], batch["cam2ego"], tuple(batch["images"].shape[-2:]), batch["img_aug"],
+                        batch["bda"], segments=batch.get("segments"),
+                        generator=torch.Generator().manual_seed(seed * 1_000_003 + j)))
+        grads = {k: torch.autograd.grad(v, z, retain_graph=True)[0] for k, v in terms.items()}
+        g_ce = grads["loss_occ"]
+        for k, g in grads.items():
+            s = sums.setdefault(k, {"loss": 0.0, "grad_ratio": 0.0, "cos_classes": 0.0})
+            s["loss"] += float(terms[k])
+            s["grad_ratio"] += float(g.norm() / g_ce.norm().clamp(min=1e-30))
+            s["cos_classes"] += float(F.cosine_similarity(g[:, :-1].flatten(), g_ce[:, :-1].flatten(), dim=0))
+    return {k: {m: v / len(picks) for m, v in s.items()} for k, s in sums.items()}
+
+
+def balance_table(res: dict, title: str = "") -> str:
+    lines = [title + "\n" if title else "", "| term | weighted loss | gradient at the logits / CE's | cosine with CE (class logits) |",
+             "| --- | --- | --- | --- |"]
+    for k, r in res.items():
+        lines.append(f"| {k} | {r['loss']:.3f} | {r['grad_ratio']:.2f} | {r['cos_classes']:.3f} |")
+    return "\n".join(line for line in lines if line) + "\n"

@@ -95,6 +95,8 @@ class OccupancyModule(L.LightningModule):
                 p.requires_grad_(False)
             self.__dict__["frozen_teacher"] = teacher  # not a submodule: never in the optimizer or the checkpoint
             t = cfg.train
+            if not 0.0 <= t.distill_start < 1.0:
+                raise ValueError(f"[train] distill_start must be in [0, 1), got {t.distill_start}")
             self.distill = RenderedDistillation(cfg.grid.build(), num_rays=t.num_rays, lambda_rdc=t.lambda_rdc,
                                                 lambda_sad=t.lambda_sad, lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog,
                                                 rdc_variant=t.rdc_variant, rdc_temperature=t.rdc_temperature,
@@ -117,7 +119,7 @@ class OccupancyModule(L.LightningModule):
         else:
             target, mask = batch["semantics"], select_mask(batch, t.loss_mask)
         losses = {"loss_occ": occupancy_loss(out["logits"], target, mask, weight)}
-        if self.stage == "distill":
+        if self.stage == "distill" and self.global_step >= int(t.distill_start * t.max_steps):
             teacher = self.frozen_teacher.to(self.device).eval()
             with torch.no_grad():
                 tout = teacher(batch["points"], **camera_inputs(batch))

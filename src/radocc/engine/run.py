@@ -199,7 +199,8 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
         if tcfg.grid != cfg.grid or tcfg.student.num_classes != cfg.student.num_classes:
             raise ValueError(f"{teacher_ckpt}: teacher grid/classes {tcfg.grid}/{tcfg.student.num_classes} do not match "
                              f"the student's {cfg.grid}/{cfg.student.num_classes}")
-        teacher = build_model(tcfg, "teacher", tstate, where=str(teacher_ckpt))
+        with torch.random.fork_rng():  # building the teacher must not change the student's initialisation
+            teacher = build_model(tcfg, "teacher", tstate, where=str(teacher_ckpt))
     dcfg = data_config(cfg, stage, segments=stage == "distill" and t.lambda_sad > 0)
     from radocc.data.index import load_index
 
@@ -219,6 +220,13 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
             t, max_steps=steps_for_epochs(len(ds), t.epochs, t.batch_size, devices * num_nodes)))
         t = cfg.train  # the checkpoint records the resolved length
     module = OccupancyModule(cfg, stage, teacher, class_weight=class_weights(idx, cfg) if t.class_balance else None)
+    if t.init_from:
+        icfg, istage, istate = load_checkpoint(t.init_from)
+        if (istage == "teacher") != (stage == "teacher"):
+            raise ValueError(f"{t.init_from}: init_from is a {istage!r} checkpoint; a {stage!r} run needs a "
+                             f"{'teacher' if stage == 'teacher' else 'student'} one")
+        build_model(cfg, "teacher" if stage == "teacher" else "baseline", istate, where=t.init_from)  # readable mismatches
+        module.model.load_state_dict(istate)
     last = out / "last.ckpt"
     start = 0
     if resume and last.exists():

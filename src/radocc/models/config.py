@@ -105,6 +105,14 @@ class TrainConfig:
     supervision: str = "dense"
     """``dense`` (Occ3D voxels inside ``loss_mask``) or ``sparse`` (voxelised single-sweep lidarseg
     points: a voxel is supervised with the majority class of the points in it, only where points fall)."""
+    distill_start: float = 0.0
+    """Fraction of the run trained on the labels alone before the distillation terms switch on
+    (stage ``distill``); 0 = from the first step. With the same seed the first steps are the
+    baseline's own, so the baseline run is the exact control."""
+    init_from: str = ""
+    """Checkpoint whose model weights start this run (a student's for a student stage, a teacher's
+    for the teacher); "" = a fresh model. The optimizer, schedule and step start from 0. The authors'
+    distillation configs start the student from a trained one (``load_from``)."""
     skip_bad_samples: bool = False
     """Train without the samples that fail to load (reported); False = refuse to start and list them."""
     checkpoint_every: int = 100
