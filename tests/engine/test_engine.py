@@ -144,6 +144,27 @@ def test_distill_start_leaves_the_first_steps_to_the_baseline(world, tmp_path):
                         load_and_build_teacher(t_ckpt))
 
 
+def test_oracle_teacher_logits_are_the_labels():
+    from radocc.engine.module import oracle_logits
+    from radocc.ops import density_from_logits
+
+    labels = torch.randint(0, 18, (1, 4, 4, 2))
+    z = oracle_logits(labels, 18)
+    assert torch.equal(z.argmax(1), labels) and set(z.unique().tolist()) == {-10.0, 10.0}
+    # as a density: a labelled voxel is opaque within one 0.4 m voxel, a free one transparent
+    alpha = 1 - torch.exp(-density_from_logits(z, "prob", -1, 0.4) * 0.4)
+    assert alpha[labels != 17].min() > 0.999999 and alpha[labels == 17].max() < 1e-6
+
+
+def test_bad_teacher_source_is_refused():
+    cfg = _cfg()
+    bad = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, teacher_source="gt"))
+    from radocc.models import FusionTeacher
+
+    with pytest.raises(ValueError, match="teacher_source must be"):
+        OccupancyModule(bad, "distill", FusionTeacher(cfg))
+
+
 def load_and_build_teacher(path):
     from radocc.engine.run import build_model
 

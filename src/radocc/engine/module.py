@@ -95,6 +95,8 @@ class OccupancyModule(L.LightningModule):
                 p.requires_grad_(False)
             self.__dict__["frozen_teacher"] = teacher  # not a submodule: never in the optimizer or the checkpoint
             t = cfg.train
+            if t.teacher_source not in ("model", "labels"):
+                raise ValueError(f"[train] teacher_source must be 'model' or 'labels', got {t.teacher_source!r}")
             if not 0.0 <= t.distill_start < 1.0:
                 raise ValueError(f"[train] distill_start must be in [0, 1), got {t.distill_start}")
             self.distill = RenderedDistillation(cfg.grid.build(), num_rays=t.num_rays, lambda_rdc=t.lambda_rdc,
@@ -123,8 +125,11 @@ class OccupancyModule(L.LightningModule):
             teacher = self.frozen_teacher.to(self.device).eval()
             with torch.no_grad():
                 tout = teacher(batch["points"], **camera_inputs(batch))
+            t_logits = tout["logits"]
+            if t.teacher_source == "labels":
+                t_logits = oracle_logits(batch["semantics"], t_logits.shape[1]).to(t_logits.dtype)
             b = batch["images"]
-            losses.update(self.distill(tout["logits"], out["logits"], batch["K"], batch["cam2ego"], tuple(b.shape[-2:]),
+            losses.update(self.distill(t_logits, out["logits"], batch["K"], batch["cam2ego"], tuple(b.shape[-2:]),
                                        batch["img_aug"], batch["bda"], segments=batch.get("segments"),
                                        generator=torch.Generator().manual_seed(t.seed * 1_000_003 + self.global_step)))
             if t.lambda_prob_kd > 0:
@@ -156,6 +161,12 @@ class OccupancyModule(L.LightningModule):
         opt = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=t.lr, weight_decay=t.weight_decay)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, t))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def oracle_logits(labels: Tensor, num_classes: int, margin: float = 10.0) -> Tensor:
+    """(B, X, Y, Z) labels -> (B, C+1, X, Y, Z) logits: +margin for the label, -margin elsewhere."""
+    onehot = torch.nn.functional.one_hot(labels.long(), num_classes).permute(0, 4, 1, 2, 3).float()
+    return margin * (2 * onehot - 1)
 
 
 def b_size(batch: dict) -> int:

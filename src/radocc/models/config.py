@@ -105,6 +105,10 @@ class TrainConfig:
     supervision: str = "dense"
     """``dense`` (Occ3D voxels inside ``loss_mask``) or ``sparse`` (voxelised single-sweep lidarseg
     points: a voxel is supervised with the majority class of the points in it, only where points fall)."""
+    teacher_source: str = "model"
+    """``model`` (the frozen teacher) or ``labels``: an oracle teacher whose logits are the ground-truth
+    labels (+10 for the labelled class, -10 elsewhere), a diagnostic of the distillation losses
+    themselves (what they do with perfect targets); only the rendered losses use it."""
     distill_start: float = 0.0
     """Fraction of the run trained on the labels alone before the distillation terms switch on
     (stage ``distill``); 0 = from the first step. With the same seed the first steps are the
