@@ -13,6 +13,9 @@ import time
 from pathlib import Path
 
 
+# The paper's weights under the normalisation of the authors' code (docs/DESIGN.md, "kl_reduction").
+DEFAULT_VARIANT = "rdc_rsc_bin"
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -79,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     rows = {}
     for name, label in (("baseline", "Baseline"), ("radocc", "RadOcc")):
         variant, meta = runs[name]
-        rows[label if variant == "rdc_rsc" or name == "baseline" else f"RadOcc ({variant})"] = ensure_eval(
+        rows[label if variant == DEFAULT_VARIANT or name == "baseline" else f"RadOcc ({variant})"] = ensure_eval(
             meta, out / "runs" / f"{variant}-s{args.seed}", index, "val", rayiou=True)
     t_eval = out / "teacher" / "eval-val.json"
     if t_eval.exists() and json.loads(t_eval.read_text()).get("ckpt_mtime") == teacher.stat().st_mtime:
@@ -125,7 +128,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--world", default=None, help="use this synthetic world folder (generated if absent)")
     p.add_argument("--steps", type=int, default=None, help="training steps per model")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--radocc-variant", default="rdc_rsc",
-                   help="the distill variant shown as RadOcc (configs/ablations.toml; default: the paper's weights)")
+    p.add_argument("--radocc-variant", default=DEFAULT_VARIANT,
+                   help="the distill variant shown as RadOcc (configs/ablations.toml; default: the paper's weights "
+                        "100 / 10 / 10 with the KL averaged over bins as in the authors' code; rdc_rsc = per-ray KL)")
     p.add_argument("--variants-file", default=str(Path(__file__).resolve().parents[3] / "configs" / "ablations.toml"))
     p.set_defaults(func=run)
