@@ -152,7 +152,7 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
             s = sums.setdefault(k, {"loss": 0.0, "grad_ratio": 0.0, "cos_classes": 0.0})
             s["loss"] += float(terms[k].detach())
             s["grad_ratio"] += float(g.norm() / g_ce.norm().clamp(min=1e-30))
-            s["cos_classes"] += float(F.cosine_similarity(g[:, :-1].flatten(), g_ce[:, :-1].flatten(), dim=0))
+            s["cos_classes"] += float(F.cosine_similarity(g[:, :-1].flatten().double(), g_ce[:, :-1].flatten().double(), dim=0))
     return {k: {m: v / len(picks) for m, v in s.items()} for k, s in sums.items()}
 
 
