@@ -13,7 +13,7 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
-# The main job: the paper's experiment on the embedded synthetic world (18-27 minutes on 2 cores, measured).
+# The main job: the paper's experiment on the embedded synthetic world (17-26 minutes on 2 cores, measured).
 demo: $(VENV)/.installed
 	$(VENV)/bin/radocc demo --out outputs/demo
 
