@@ -118,8 +118,7 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     import torch.nn.functional as F
 
     from radocc.data.dataset import OccDataset, collate
-    from radocc.distill import RenderedDistillation
-    from radocc.engine.module import camera_inputs, occupancy_loss, predict_logits, select_mask
+    from radocc.engine.module import camera_inputs, occupancy_loss, predict_logits, rendered_distillation, select_mask
     from radocc.engine.run import build_model, data_config, load_checkpoint
 
     scfg, sstage, sstate = load_checkpoint(student)
@@ -130,9 +129,7 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     smodel = build_model(scfg, sstage, sstate, where=str(student)).eval()
     tmodel = build_model(tcfg, "teacher", tstate, where=str(teacher)).eval()
     grid = scfg.grid.build()
-    rd = RenderedDistillation(grid, num_rays=t.num_rays, lambda_rdc=t.lambda_rdc, lambda_sad=t.lambda_sad,
-                              lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog, rdc_variant=t.rdc_variant,
-                              rdc_temperature=t.rdc_temperature, kl_reduction=t.kl_reduction)
+    rd = rendered_distillation(grid, t)
     ds = OccDataset(index, "train", data_config(scfg, "distill", segments=t.lambda_sad > 0), train=True, seed=seed)
     picks = torch.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().long().tolist()
     sums: dict[str, dict[str, float]] = {}

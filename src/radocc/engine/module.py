@@ -99,10 +99,7 @@ class OccupancyModule(L.LightningModule):
                 raise ValueError(f"[train] teacher_source must be 'model' or 'labels', got {t.teacher_source!r}")
             if not 0.0 <= t.distill_start < 1.0:
                 raise ValueError(f"[train] distill_start must be in [0, 1), got {t.distill_start}")
-            self.distill = RenderedDistillation(cfg.grid.build(), num_rays=t.num_rays, lambda_rdc=t.lambda_rdc,
-                                                lambda_sad=t.lambda_sad, lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog,
-                                                rdc_variant=t.rdc_variant, rdc_temperature=t.rdc_temperature,
-                                                kl_reduction=t.kl_reduction)
+            self.distill = rendered_distillation(cfg.grid.build(), t)
 
     def forward(self, batch: dict) -> dict:
         if self.stage == "teacher":
@@ -161,6 +158,13 @@ class OccupancyModule(L.LightningModule):
         opt = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=t.lr, weight_decay=t.weight_decay)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, t))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def rendered_distillation(grid, t) -> RenderedDistillation:
+    """The :class:`RenderedDistillation` a ``[train]`` table (``TrainConfig``) describes."""
+    return RenderedDistillation(grid, num_rays=t.num_rays, lambda_rdc=t.lambda_rdc, lambda_sad=t.lambda_sad,
+                                lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog, rdc_variant=t.rdc_variant,
+                                rdc_temperature=t.rdc_temperature, kl_reduction=t.kl_reduction)
 
 
 def oracle_logits(labels: Tensor, num_classes: int, margin: float = 10.0) -> Tensor:
