@@ -156,6 +156,20 @@ def test_oracle_teacher_logits_are_the_labels():
     assert alpha[labels != 17].min() > 0.999999 and alpha[labels == 17].max() < 1e-6
 
 
+def test_oracle_teacher_trains(world, tmp_path):
+    import csv
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=2, teacher_source="labels"))
+    index = str(world / "index.json")
+    t_ckpt = train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=1)), index, "teacher",
+                   tmp_path / "t", progress=False)
+    train(cfg, index, "distill", tmp_path / "d", teacher_ckpt=str(t_ckpt), progress=False)
+    rows = list(csv.DictReader(open(next((tmp_path / "d").rglob("metrics.csv")))))
+    rdc = [float(r["train/loss_rdc"]) for r in rows if r.get("train/loss_rdc")]
+    assert rdc and all(math.isfinite(v) and v > 0 for v in rdc)
+
+
 def test_bad_teacher_source_is_refused():
     cfg = _cfg()
     bad = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, teacher_source="gt"))

@@ -16,6 +16,7 @@ from pathlib import Path
 # The paper's weights under the normalisation of the authors' code (docs/DESIGN.md, "kl_reduction").
 DEFAULT_VARIANT = "rdc_rsc_bin"
 
+
 def run(args: argparse.Namespace) -> int:
     import torch
 

@@ -119,12 +119,15 @@ class OccupancyModule(L.LightningModule):
             target, mask = batch["semantics"], select_mask(batch, t.loss_mask)
         losses = {"loss_occ": occupancy_loss(out["logits"], target, mask, weight)}
         if self.stage == "distill" and self.global_step >= int(t.distill_start * t.max_steps):
-            teacher = self.frozen_teacher.to(self.device).eval()
-            with torch.no_grad():
-                tout = teacher(batch["points"], **camera_inputs(batch))
-            t_logits = tout["logits"]
-            if t.teacher_source == "labels":
-                t_logits = oracle_logits(batch["semantics"], t_logits.shape[1]).to(t_logits.dtype)
+            tout = None
+            if t.teacher_source == "model" or t.lambda_prob_kd > 0 or t.lambda_feature_kd > 0:
+                teacher = self.frozen_teacher.to(self.device).eval()
+                with torch.no_grad():
+                    tout = teacher(batch["points"], **camera_inputs(batch))
+            if t.teacher_source == "labels":  # the oracle: no teacher forward needed for the rendered losses
+                t_logits = oracle_logits(batch["semantics"], out["logits"].shape[1]).to(out["logits"].dtype)
+            else:
+                t_logits = tout["logits"]
             b = batch["images"]
             losses.update(self.distill(t_logits, out["logits"], batch["K"], batch["cam2ego"], tuple(b.shape[-2:]),
                                        batch["img_aug"], batch["bda"], segments=batch.get("segments"),

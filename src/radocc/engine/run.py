@@ -55,21 +55,26 @@ def build_model(cfg: ModelConfig, stage: str, state: dict | None = None, where: 
     (mismatches are listed, at most 8 of each kind)."""
     model = FusionTeacher(cfg) if stage == "teacher" else CameraStudent(cfg)
     if state is not None:
-        own = model.state_dict()
-        missing = [k for k in own if k not in state]
-        unexpected = [k for k in state if k not in own]
-        shapes = [f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in own
-                  if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
-        if missing or unexpected or shapes:
-            parts = []
-            for label, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
-                if items:
-                    more = f" (+{len(items) - 8} more)" if len(items) > 8 else ""
-                    parts.append(f"{len(items)} {label}:\n    " + "\n    ".join(items[:8]) + more)
-            raise ValueError(f"{where} does not fit the {stage} model of its config ({cfg.student.num_classes} classes, "
-                             f"{cfg.student.backbone}):\n  " + "\n  ".join(parts))
-        model.load_state_dict(state)
+        load_state(model, state, cfg, stage, where)
     return model.eval()
+
+
+def load_state(model: torch.nn.Module, state: dict, cfg: ModelConfig, stage: str, where: str) -> None:
+    """Load ``state`` into ``model`` key for key and shape for shape, or raise listing the mismatches."""
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in own
+              if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    if missing or unexpected or shapes:
+        parts = []
+        for label, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
+            if items:
+                more = f" (+{len(items) - 8} more)" if len(items) > 8 else ""
+                parts.append(f"{len(items)} {label}:\n    " + "\n    ".join(items[:8]) + more)
+        raise ValueError(f"{where} does not fit the {stage} model of its config ({cfg.student.num_classes} classes, "
+                         f"{cfg.student.backbone}):\n  " + "\n  ".join(parts))
+    model.load_state_dict(state)
 
 
 def steps_for_epochs(samples: int, epochs: int, batch_size: int, world: int) -> int:
@@ -225,8 +230,7 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
         if (istage == "teacher") != (stage == "teacher"):
             raise ValueError(f"{t.init_from}: init_from is a {istage!r} checkpoint; a {stage!r} run needs a "
                              f"{'teacher' if stage == 'teacher' else 'student'} one")
-        build_model(cfg, "teacher" if stage == "teacher" else "baseline", istate, where=t.init_from)  # readable mismatches
-        module.model.load_state_dict(istate)
+        load_state(module.model, istate, cfg, stage, t.init_from)
     last = out / "last.ckpt"
     start = 0
     if resume and last.exists():
