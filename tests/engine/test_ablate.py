@@ -26,6 +26,20 @@ def test_mistyped_override_is_refused(tmp_path):
         load_variants(bad)
 
 
+def test_student_overrides_are_checked_and_applied(tmp_path):
+    from radocc.commands.ablate import variant_config
+    from radocc.models import load_config
+
+    bad = tmp_path / "a.toml"
+    bad.write_text('[variants.x]\nstage = "baseline"\nstudent = { lift_upsampel = 4 }\n')
+    with pytest.raises(ValueError, match=r"variants.x.student: unknown field\(s\) \['lift_upsampel'\]"):
+        load_variants(bad)
+    variants, _ = load_variants(VARIANTS)
+    cfg = variant_config(load_config("tiny"), variants["baseline_lift4_depth"], 1, 7, tmp_path)
+    assert cfg.student.lift_upsample == 4 and cfg.train.lambda_depth == 0.05
+    assert cfg.train.seed == 1 and cfg.train.max_steps == 7
+
+
 def test_summary_is_mean_and_sample_std():
     rows = {"baseline": [{"miou": 10.0, "lidarseg_miou": 5.0, "seed": 0}, {"miou": 12.0, "lidarseg_miou": 7.0, "seed": 1}],
             "rdc": [{"miou": 13.0, "lidarseg_miou": 6.0, "seed": 0}]}

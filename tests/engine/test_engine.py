@@ -317,3 +317,23 @@ def test_epochs_set_the_run_length():
         steps_for_epochs(3, 1, 4, 1)
     for preset in ("r50", "swinb"):
         assert load_config(preset).train.epochs == 24
+
+
+def test_depth_supervision_adds_the_bevdet_depth_loss_on_lidar_targets(world):
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.engine.module import depth_loss, depth_targets, occupancy_loss, select_mask
+    from radocc.engine.run import data_config
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, lift_upsample=2),
+                              train=dataclasses.replace(cfg.train, lambda_depth=0.05))
+    batch = collate([OccDataset(str(world / "index.json"), "train", data_config(cfg, "baseline", False))[0]])
+    torch.manual_seed(0)
+    m = OccupancyModule(cfg, "baseline")
+    loss = m.training_step(batch, 0)
+    out = m(batch)
+    assert out["depth"].shape[-2:] == (4, 12)  # 32 x 88 at stride 16, upsampled x2
+    bins = depth_targets(batch, cfg.student, (4, 12))
+    assert bins.shape == (1, 6, 4, 12) and 0.2 < float((bins >= 0).float().mean()) <= 1.0
+    ref = occupancy_loss(out["logits"], batch["semantics"], select_mask(batch, "camera")) + 0.05 * depth_loss(out["depth"], bins)
+    assert loss.item() == pytest.approx(ref.item(), rel=1e-5)

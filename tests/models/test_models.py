@@ -152,3 +152,20 @@ def test_onnx_export_equals_pytorch(tmp_path):
     import onnx
 
     assert [i.name for i in onnx.load(str(path)).graph.input] == ["images"]
+
+
+def test_lift_upsample_casts_more_frustum_rays_and_keeps_the_volume():
+    cfg = _small("tiny")
+    torch.manual_seed(0)
+    base = CameraStudent(cfg).eval()
+    torch.manual_seed(0)
+    up = CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, lift_upsample=4))).eval()
+    up.load_state_dict(base.state_dict())  # no new weights: the upsampling is parameter-free
+    with torch.no_grad():
+        a, b = base(**_inputs()), up(**_inputs())
+    assert a["depth"].shape[-2:] == (4, 6) and b["depth"].shape[-2:] == (16, 24)
+    assert a["logits"].shape == b["logits"].shape
+    # more rays fill more voxels of the lifted volume
+    assert int((b["features"].abs().sum(1) > 0).sum()) > int((a["features"].abs().sum(1) > 0).sum())
+    with pytest.raises(ValueError, match="lift_upsample"):
+        CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, lift_upsample=0)))

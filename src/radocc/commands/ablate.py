@@ -1,6 +1,6 @@
 """``radocc ablate``: distillation variants x seeds on the embedded world, each run cached.
 
-Variants come from ``configs/ablations.toml`` (a stage plus [train] overrides). Every (variant, seed)
+Variants come from ``configs/ablations.toml`` (a stage plus [train] and [student] overrides). Every (variant, seed)
 run lives in ``OUT/runs/<variant>-s<seed>/`` with its resolved config (``config.json``), its
 checkpoint and its evaluations (``eval-<split>.json``); a finished run or evaluation is never redone,
 so the table can be filled over several sittings. All students share one frozen teacher. The table
@@ -18,8 +18,8 @@ from pathlib import Path
 
 
 def load_variants(path: str | Path) -> tuple[dict, dict]:
-    """``(variants, groups)`` from an ablation TOML; unknown [train] fields are refused here."""
-    from radocc.models.config import TrainConfig, _build
+    """``(variants, groups)`` from an ablation TOML; unknown [train] / [student] fields are refused here."""
+    from radocc.models.config import StudentConfig, TrainConfig, _build
 
     path = Path(path)
     data = tomllib.loads(path.read_text())
@@ -28,6 +28,7 @@ def load_variants(path: str | Path) -> tuple[dict, dict]:
         if v.get("stage") not in ("baseline", "distill"):
             raise ValueError(f"{path}: variant {name!r}: stage must be 'baseline' or 'distill', got {v.get('stage')!r}")
         _build(TrainConfig, dict(v.get("train", {})), f"{path}:variants.{name}.train")
+        _build(StudentConfig, dict(v.get("student", {})), f"{path}:variants.{name}.student")
         if "init" in v:
             if v["init"] not in variants or "init" in variants[v["init"]]:
                 raise ValueError(f"{path}: variant {name!r}: init must name a variant without an init of its own, "
@@ -52,14 +53,19 @@ def _done(ckpt: Path, steps: int) -> bool:
 
 
 def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
-    from radocc.models.config import TrainConfig, _build
+    from radocc.models.config import StudentConfig, TrainConfig, _build
 
+    from radocc.engine.run import _tuples_to_lists
+
+    student = _tuples_to_lists(dataclasses.asdict(base.student))
+    student.update(variant.get("student", {}))
     train = dict(dataclasses.asdict(base.train))
     train.update(variant.get("train", {}))
     train.update(seed=seed, max_steps=steps)
     if train.get("segments") == "slic":
         train["segments"] = str(world / "segments-slic")
-    return dataclasses.replace(base, train=_build(TrainConfig, train, "variant"))
+    return dataclasses.replace(base, train=_build(TrainConfig, train, "variant"),
+                               student=_build(StudentConfig, student, "variant"))
 
 
 def with_init(variant: dict, seed: int, out: Path) -> dict:

@@ -43,6 +43,43 @@ def occupancy_loss(logits: Tensor, labels: Tensor, mask: Tensor | None, weight: 
     return (ce * m).sum() / m.sum().clamp(min=1.0)
 
 
+def depth_loss(depth_probs: Tensor, bins: Tensor) -> Tensor:
+    """BEVDet's depth loss: binary cross-entropy between depth distributions and one-hot LiDAR bins,
+    summed over bins and over the pixels that have a point, divided by their number.
+
+    Args:
+        depth_probs: (B, N, D, h, w) softmax over depth bins.
+        bins: (B, N, h, w) int64 target bin, -1 where no point (see :func:`radocc.ops.depth.depth_bin_index`).
+    Returns:
+        scalar; 0 (with a gradient path) when no pixel has a point.
+    """
+    d = depth_probs.shape[2]
+    probs = depth_probs.movedim(2, -1).reshape(-1, d)
+    target = bins.reshape(-1)
+    fg = target >= 0
+    dt = torch.promote_types(probs.dtype, torch.float32)  # half-precision BCE is unsafe
+    onehot = F.one_hot(target[fg], d).to(dt)
+    with torch.autocast(device_type=probs.device.type, enabled=False):
+        bce = F.binary_cross_entropy(probs[fg].to(dt), onehot, reduction="sum")
+    return bce / fg.sum().clamp(min=1)
+
+
+def depth_targets(batch: dict, depth_cfg, feat_hw: tuple[int, int]) -> Tensor:
+    """(B, N, h, w) target bins (-1 = none) from each sample's keyframe LiDAR points (time lag 0)."""
+    from radocc.ops.depth import depth_bin_index, depth_map_from_points
+
+    image_hw = tuple(batch["images"].shape[-2:])
+    maps = []
+    for i, pts in enumerate(batch["points"]):
+        pts = pts.to(batch["K"].device)
+        if pts.shape[1] > 4:
+            pts = pts[pts[:, 4] == 0]
+        maps.append(depth_map_from_points(pts[:, :3].to(batch["K"].dtype), batch["K"][i], batch["cam2ego"][i],
+                                          batch["img_aug"][i], batch["bda"][i], image_hw, feat_hw))
+    s = depth_cfg
+    return depth_bin_index(torch.stack(maps), s.depth_min, s.depth_max, s.depth_step)
+
+
 def voxelise_lidarseg(points: Tensor, labels: Tensor, grid) -> tuple[Tensor, Tensor]:
     """Sparse supervision from one LiDAR sweep: each voxel that holds points takes their majority
     lidarseg class (1..16 = Occ3D 1..16; label 0 = ignore, never counted).
@@ -118,6 +155,9 @@ class OccupancyModule(L.LightningModule):
         else:
             target, mask = batch["semantics"], select_mask(batch, t.loss_mask)
         losses = {"loss_occ": occupancy_loss(out["logits"], target, mask, weight)}
+        if t.lambda_depth > 0 and self.stage != "teacher":
+            bins = depth_targets(batch, self.cfg.student, tuple(out["depth"].shape[-2:]))
+            losses["loss_depth"] = t.lambda_depth * depth_loss(out["depth"], bins)
         if self.stage == "distill" and self.global_step >= int(t.distill_start * t.max_steps):
             tout = None
             if t.teacher_source == "model" or t.lambda_prob_kd > 0 or t.lambda_feature_kd > 0:

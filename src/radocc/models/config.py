@@ -36,6 +36,12 @@ class StudentConfig:
     """Network input (H, W)."""
     neck_channels: int = 256
     """FPN output channels (stride 16)."""
+    lift_upsample: int = 1
+    """Bilinear upsampling of the stride-16 features before the LSS lift (1 = BEVDet's stride 16). The
+    lift casts one frustum ray per feature pixel, so small images leave most voxels unreached: at
+    64 x 176 and stride 16 (4 x 11 rays per view) the rays reach 8% of the manmade and 18% of the car
+    voxels in view; an upsampling of 4 (16 x 44 rays, the angular density of the paper's 256 x 704
+    input at stride 16) reaches 70% and 73%."""
     depth_min: float = 1.0
     """First depth bin (m), BEVDet: 1."""
     depth_max: float = 45.0
@@ -147,6 +153,11 @@ class TrainConfig:
     """Feature MSE (baseline distiller)."""
     lambda_silog: float = 0.0
     """RDC(-): SILog on rendered depth."""
+    lambda_depth: float = 0.0
+    """The student's depth supervision from LiDAR (BEVDet/BEVDepth): binary cross-entropy between each
+    feature pixel's depth distribution and the one-hot bin of the nearest keyframe point projected
+    into its patch, summed over bins, averaged over pixels with a point. BEVDet-occ, the paper's
+    baseline, uses 0.05; 0 switches it off. Applies to the baseline and the distilled student alike."""
     segments: str = "instance"
     """Segments for SAD: ``instance`` or a folder of ``radocc segments`` maps."""
     seed: int = 0

@@ -53,6 +53,9 @@ class CameraStudent(nn.Module):
         depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
         self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid)
         self.history = s.history
+        if s.lift_upsample < 1:
+            raise ValueError(f"[student] lift_upsample must be >= 1, got {s.lift_upsample}")
+        self.lift_upsample = s.lift_upsample
         c = s.context_channels
         self.temporal = conv3d_block(c * (s.history + 1), c) if s.history else nn.Identity()
         self.encoder = conv3d_block(c, c)
@@ -63,6 +66,8 @@ class CameraStudent(nn.Module):
         b, n = images.shape[:2]
         c4, c5 = self.backbone(images.flatten(0, 1))
         f = self.neck(c4, c5)
+        if self.lift_upsample > 1:
+            f = nn.functional.interpolate(f, scale_factor=self.lift_upsample, mode="bilinear", align_corners=False)
         f = f.view(b, n, *f.shape[1:])
         return self.view(f, K, cam2ego, img_aug, bda, tuple(images.shape[-2:]))
 

@@ -1,0 +1,77 @@
+"""LiDAR depth targets for a camera's depth distribution (BEVDet/BEVDepth depth supervision).
+
+The LSS student predicts, per feature pixel, a softmax over depth bins. BEVDet-occ (the paper's
+baseline, ``loss_depth_weight = 0.05``) supervises it with the LiDAR points projected into each view:
+the nearest point inside each feature pixel's patch gives that pixel's depth, and its bin is the
+target. These functions make those targets from points already in the (BEV-augmented) ego frame.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["project_points", "depth_map_from_points", "depth_bin_index"]
+
+
+def project_points(points: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor | None = None
+                   ) -> tuple[Tensor, Tensor]:
+    """Project ego points into every view's augmented image.
+
+    Args:
+        points: (P, 3) in the BEV-augmented ego frame (the frame ``bda`` maps the ego frame to).
+        K: (N, 3, 3) intrinsics; cam2ego: (N, 4, 4); img_aug: (N, 3, 3) image augmentation acting on
+            homogeneous pixel coordinates; bda: (4, 4) or None (identity).
+    Returns:
+        uv: (N, P, 2) augmented-image pixel coordinates (x right, y down; a pixel's centre at +0.5).
+        z: (N, P) camera-frame depth in metres (<= 0 behind the camera).
+    """
+    if points.dim() != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (P, 3), got {tuple(points.shape)}")
+    p = points
+    if bda is not None:
+        p = (p - bda[:3, 3]) @ torch.linalg.inv(bda[:3, :3]).T
+    ego2cam = torch.linalg.inv(cam2ego)  # (N, 4, 4)
+    pc = torch.einsum("nij,pj->npi", ego2cam[:, :3, :3], p) + ego2cam[:, None, :3, 3]  # (N, P, 3)
+    z = pc[..., 2]
+    pix = torch.einsum("nij,npj->npi", img_aug @ K, pc)  # (N, P, 3), homogeneous
+    uv = pix[..., :2] / pix[..., 2:3].clamp(min=1e-6)
+    return uv, z
+
+
+def depth_map_from_points(points: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor | None,
+                          image_hw: tuple[int, int], feat_hw: tuple[int, int], min_depth: float = 1e-3) -> Tensor:
+    """Per feature pixel, the depth of the nearest point that projects into its patch of the image.
+
+    Args:
+        points, K, cam2ego, img_aug, bda: as in :func:`project_points`.
+        image_hw: (H, W) of the augmented image; feat_hw: (h, w) of the feature map (a feature pixel
+            covers an (H / h) x (W / w) patch).
+        min_depth: points nearer than this (or behind the camera) are dropped.
+    Returns:
+        (N, h, w) depth in metres, 0 where no point falls.
+    """
+    H, W = image_hw
+    h, w = feat_hw
+    uv, z = project_points(points, K, cam2ego, img_aug, bda)
+    n = K.shape[0]
+    col = torch.floor(uv[..., 0] * (w / W)).long()
+    row = torch.floor(uv[..., 1] * (h / H)).long()
+    ok = (z > min_depth) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
+    view = torch.arange(n, device=points.device)[:, None].expand_as(col)
+    flat = (view * h * w + row.clamp(0, h - 1) * w + col.clamp(0, w - 1))[ok]
+    out = torch.full((n * h * w,), float("inf"), dtype=z.dtype, device=z.device)
+    out = out.scatter_reduce(0, flat, z[ok], reduce="amin", include_self=True)
+    out = torch.where(torch.isinf(out), torch.zeros_like(out), out)
+    return out.view(n, h, w)
+
+
+def depth_bin_index(depth: Tensor, depth_min: float, depth_max: float, depth_step: float) -> Tensor:
+    """Bin of each depth among ``arange(depth_min, depth_max, depth_step)``; -1 where none.
+
+    Bin k holds depths in [depth_min + k * step, depth_min + (k + 1) * step) (BEVDet's convention: the
+    frustum point of bin k sits at its near edge). Depth 0 (no point) and depths outside the range are -1.
+    """
+    num = len(torch.arange(depth_min, depth_max, depth_step))
+    k = torch.floor((depth - depth_min) / depth_step).long()
+    valid = (depth > 0) & (k >= 0) & (k < num)
+    return torch.where(valid, k, torch.full_like(k, -1))
