@@ -90,6 +90,14 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
     assert one["loss_occ"]["grad_ratio"] == pytest.approx(1.0) and one["loss_occ"]["cos_classes"] == pytest.approx(1.0)
     assert two["loss_kl"]["grad_ratio"] == pytest.approx(one["loss_kl"]["grad_ratio"] / 17, rel=1e-4)
     assert 0 < two["loss_rdc"]["grad_ratio"] < 2 * one["loss_rdc"]["grad_ratio"]
+    # radocc diagnose --reach: shares of the class's voxels, both from the same voxels
+    from radocc.engine.diagnose import class_reach
+
+    r = class_reach({"teacher": str(t_ckpt), "baseline": str(b_ckpt)}, index, "val", ("driveable_surface", "car"), max_samples=2)
+    for name in ("teacher", "baseline"):
+        drv = r[name]["driveable_surface"]
+        assert drv["voxels"] > 0 and 0 <= drv["right"] + drv["free"] <= 1 and 0 <= drv["p_gt"] <= 1
+    assert r["teacher"]["driveable_surface"]["voxels"] == r["baseline"]["driveable_surface"]["voxels"]
 
 
 def test_init_from_starts_a_run_from_a_trained_student(world, tmp_path):
@@ -337,3 +345,27 @@ def test_depth_supervision_adds_the_bevdet_depth_loss_on_lidar_targets(world):
     assert bins.shape == (1, 6, 4, 12) and 0.2 < float((bins >= 0).float().mean()) <= 1.0
     ref = occupancy_loss(out["logits"], batch["semantics"], select_mask(batch, "camera")) + 0.05 * depth_loss(out["depth"], bins)
     assert loss.item() == pytest.approx(ref.item(), rel=1e-5)
+
+
+def test_reach_counts_by_hand():
+    from radocc.engine.diagnose import reach_counts
+
+    logits = torch.zeros(3, 2, 2, 1)  # classes 0, 1 and free (2)
+    logits[2] = 1.0  # free wins everywhere ...
+    logits[0, 0, 0, 0] = 3.0  # ... except at (0, 0), class 0
+    sem = torch.tensor([[0, 0], [0, 1]]).view(2, 2, 1)
+    mask = torch.tensor([[True, True], [False, True]]).view(2, 2, 1)
+    c = reach_counts(logits, sem, mask, [0, 1])
+    p_right = math.exp(3) / (math.exp(3) + 1 + math.e)
+    p_free = 1 / (2 + math.e)  # softmax(0, 0, 1)[0]
+    torch.testing.assert_close(c[:, 0], torch.tensor([2.0, 1.0, 1.0, p_right + p_free], dtype=torch.float64))
+    torch.testing.assert_close(c[:, 1], torch.tensor([1.0, 0.0, 1.0, p_free], dtype=torch.float64))
+
+
+def test_lift_upsample_reaches_more_voxels(world):
+    from radocc.engine.diagnose import lift_reach
+
+    cfg = _cfg()
+    r = lift_reach(cfg, str(world / "index.json"), "train", (1, 4), max_samples=2)
+    assert set(r) == {1, 4}
+    assert all(0 <= v <= 1 for v in r[1].values()) and r[4]["driveable_surface"] > r[1]["driveable_surface"]

@@ -9,9 +9,31 @@ from pathlib import Path
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from radocc.engine.diagnose import balance_table, diagnose, diagnose_table, loss_balance
+    from radocc.engine.diagnose import (
+        balance_table,
+        class_reach,
+        diagnose,
+        diagnose_table,
+        lift_reach,
+        lift_reach_table,
+        loss_balance,
+        reach_table,
+    )
 
     torch.set_num_threads(args.threads)
+    if args.lift_reach:
+        from radocc.models import load_config
+
+        ups = [int(u) for u in args.lift_reach.split(",")]
+        res = lift_reach(load_config(args.config), args.data, args.split, ups, max_samples=args.samples)
+        print(f"share of each class's voxels in mask_camera that the lift's frustum points reach "
+              f"({args.config}, {args.split}, {args.samples} samples)\n")
+        print(lift_reach_table(res))
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=1))
+        return 0
+    if not args.ckpt:
+        raise ValueError("--ckpt NAME=PATH is required (except with --lift-reach)")
     if args.balance:
         if len(args.ckpt) != 2:
             raise ValueError("--balance takes two --ckpt: NAME=STUDENT and the --teacher NAME=TEACHER")
@@ -32,6 +54,14 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--ckpt expects NAME=PATH, got {item!r}")
         name, path = item.split("=", 1)
         ckpts[name] = path
+    if args.reach:
+        res = class_reach(ckpts, args.data, args.split, args.classes.split(","), max_samples=args.samples)
+        print(f"voxels of each class inside mask_camera ({args.split}, {args.samples} samples): "
+              "predicted right / predicted free / mean predicted probability of the class\n")
+        print(reach_table(res))
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=1))
+        return 0
     res = diagnose(ckpts, args.data, args.split, teacher=args.teacher, num_rays=args.rays, max_samples=args.samples)
     print(diagnose_table(res))
     if args.json:
@@ -58,7 +88,7 @@ def _train_overrides(items: list[str]) -> dict:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("diagnose", help="is the teacher's knowledge reaching the student? rendered-ray statistics")
-    p.add_argument("--ckpt", action="append", required=True, help="NAME=PATH, repeated (one must be the --teacher name)")
+    p.add_argument("--ckpt", action="append", help="NAME=PATH, repeated (one must be the --teacher name)")
     p.add_argument("--teacher", default="teacher", help="NAME of the reference for KL(teacher||model)")
     p.add_argument("--data", required=True)
     p.add_argument("--split", default="val")
@@ -69,4 +99,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--balance", action="store_true",
                    help="instead: each loss term's gradient at the student's logits vs the CE's, on training samples")
     p.add_argument("--set", action="append", help="with --balance: a [train] override KEY=VALUE, repeated")
+    p.add_argument("--reach", action="store_true",
+                   help="instead: per class, the share of its voxels each model predicts right / free, and its mean probability")
+    p.add_argument("--classes", default="car,manmade,vegetation", help="with --reach: comma-separated Occ3D class names")
+    p.add_argument("--lift-reach", default=None, metavar="K,K,...",
+                   help="instead (no --ckpt): share of each class's voxels the student's lift reaches, per lift_upsample")
+    p.add_argument("--config", default="tiny", help="with --lift-reach: the preset")
     p.set_defaults(func=run)

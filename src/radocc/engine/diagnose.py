@@ -13,6 +13,7 @@ voxel-traversal samples as the ground truth (hard density from the labels). Per 
 from __future__ import annotations
 
 import torch
+from torch import Tensor
 
 
 def _entropy(weights, escaped, ray_indices, num_rays):
@@ -159,3 +160,119 @@ def balance_table(res: dict, title: str = "") -> str:
     for k, r in res.items():
         lines.append(f"| {k} | {r['loss']:.3f} | {r['grad_ratio']:.2f} | {r['cos_classes']:.3f} |")
     return "\n".join(line for line in lines if line) + "\n"
+
+
+REACH_CLASSES = ("car", "manmade", "vegetation")
+
+
+def _class_index(names) -> list[int]:
+    from radocc.classes import OCC3D_CLASSES
+
+    bad = [n for n in names if n not in OCC3D_CLASSES]
+    if bad:
+        raise ValueError(f"unknown class(es) {bad}; known: {list(OCC3D_CLASSES)}")
+    return [OCC3D_CLASSES.index(n) for n in names]
+
+
+def reach_counts(logits: Tensor, semantics: Tensor, mask: Tensor, class_ids: list[int], free: int = -1) -> Tensor:
+    """(4, K) float64 sums over each class's voxels inside ``mask``: voxel count, predicted right,
+    predicted free, summed probability of the class.
+
+    Args:
+        logits: (C+1, X, Y, Z); semantics: (X, Y, Z) int labels; mask: (X, Y, Z) bool.
+    """
+    prob, pred = logits.softmax(0), logits.argmax(0)
+    free = free % logits.shape[0]
+    out = torch.zeros(4, len(class_ids), dtype=torch.float64)
+    for j, c in enumerate(class_ids):
+        sel = (semantics == c) & mask.bool()
+        out[0, j] = sel.sum()
+        out[1, j] = (sel & (pred == c)).sum()
+        out[2, j] = (sel & (pred == free)).sum()
+        out[3, j] = prob[c][sel].double().sum()
+    return out
+
+
+def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=REACH_CLASSES,
+                max_samples: int = 8) -> dict[str, dict[str, dict[str, float]]]:
+    """Per checkpoint and class: over the class's voxels inside mask_camera, the share predicted as
+    the class (``right``), the share predicted free (``free``) and the mean predicted probability of
+    the class (``p_gt``) - does a model know an object is there even where the argmax says free?
+
+    Samples are spread evenly over the split (at most ``max_samples``).
+    """
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.engine.module import camera_inputs
+    from radocc.engine.run import build_model, data_config, load_checkpoint
+
+    ids = _class_index(classes)
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for name, path in ckpts.items():
+        cfg, stage, state = load_checkpoint(path)
+        model = build_model(cfg, stage, state, where=str(path)).eval()
+        ds = OccDataset(index, split, data_config(cfg, stage, False), train=False)
+        picks = sorted({int(i * len(ds) / min(max_samples, len(ds))) for i in range(min(max_samples, len(ds)))})
+        n, right, free, p = (torch.zeros(len(ids), dtype=torch.float64) for _ in range(4))
+        for i in picks:
+            b = collate([ds[i]])
+            with torch.no_grad():
+                logits = model(b["points"], **camera_inputs(b))["logits"] if stage == "teacher" else model(**camera_inputs(b))["logits"]
+            counts = reach_counts(logits[0], b["semantics"][0], b["mask_camera"][0], ids)
+            n, right, free, p = n + counts[0], right + counts[1], free + counts[2], p + counts[3]
+        out[name] = {cls: {"voxels": float(n[j]), "right": float(right[j] / n[j].clamp(min=1)),
+                           "free": float(free[j] / n[j].clamp(min=1)), "p_gt": float(p[j] / n[j].clamp(min=1))}
+                     for j, cls in enumerate(classes)}
+    return out
+
+
+def lift_reach(cfg, index: str, split: str = "train", upsamples=(1, 2, 4), max_samples: int = 8) -> dict[int, dict[str, float]]:
+    """Share of each class's voxels inside mask_camera that at least one frustum point of the
+    student's LSS lift falls into, for each ``lift_upsample`` (depth bins and image size from ``cfg``).
+    A voxel no frustum point reaches gets no image feature before the 3D convolutions."""
+    import dataclasses
+
+    from radocc.classes import OCC3D_CLASSES
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.engine.run import data_config
+    from radocc.ops.voxel_pool import frustum_points, voxel_pool_index
+
+    grid, s = cfg.grid.build(), cfg.student
+    depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
+    ds = OccDataset(index, split, data_config(cfg, "baseline", False), train=False)
+    picks = sorted({int(i * len(ds) / min(max_samples, len(ds))) for i in range(min(max_samples, len(ds)))})
+    stride = 16
+    res = {}
+    for up in upsamples:
+        tot = torch.zeros(len(OCC3D_CLASSES), dtype=torch.float64)
+        hit = torch.zeros_like(tot)
+        for i in picks:
+            b = collate([ds[i]])
+            H, W = b["images"].shape[-2:]
+            fh, fw = (-(-H // stride)) * up, (-(-W // stride)) * up
+            pts = frustum_points(b["K"], b["cam2ego"], b["img_aug"], b["bda"], (fh, fw), (H, W), depths)
+            idx, inside = voxel_pool_index(pts, grid)
+            touched = torch.zeros(grid.num_voxels, dtype=torch.bool)
+            touched[idx[inside]] = True
+            sem, mask = b["semantics"][0].reshape(-1), b["mask_camera"][0].reshape(-1).bool()
+            tot += torch.bincount(sem[mask], minlength=len(OCC3D_CLASSES)).double()
+            hit += torch.bincount(sem[mask & touched], minlength=len(OCC3D_CLASSES)).double()
+        res[up] = {c: float(hit[k] / tot[k]) for k, c in enumerate(OCC3D_CLASSES) if tot[k] > 0}
+    return res
+
+
+def reach_table(res: dict) -> str:
+    classes = list(next(iter(res.values())))
+    head = "| model | " + " | ".join(f"{c}: right / free / mean p" for c in classes) + " |"
+    lines = [head, "| --- |" + " --- |" * len(classes)]
+    for name, r in res.items():
+        lines.append(f"| {name} | " + " | ".join(f"{100 * r[c]['right']:.0f}% / {100 * r[c]['free']:.0f}% / {r[c]['p_gt']:.2f}"
+                                              for c in classes) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def lift_reach_table(res: dict) -> str:
+    classes = list(next(iter(res.values())))
+    lines = ["| lift_upsample | " + " | ".join(classes) + " |", "| --- |" + " --- |" * len(classes)]
+    for up, r in res.items():
+        lines.append(f"| {up} | " + " | ".join(f"{100 * r[c]:.0f}%" for c in classes) + " |")
+    return "\n".join(lines) + "\n"
