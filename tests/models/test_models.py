@@ -132,13 +132,14 @@ def test_configs_refuse_unknown_and_mistyped_fields(tmp_path):
         CameraStudent(dataclasses.replace(_small("tiny"), student=dataclasses.replace(_small("tiny").student, backbone_weights="/nope.pth")))
 
 
-def test_onnx_export_equals_pytorch(tmp_path):
+@pytest.mark.parametrize("lift_upsample", [1, 2])
+def test_onnx_export_equals_pytorch(tmp_path, lift_upsample):
     import numpy as np
     import onnxruntime as ort
 
     from radocc.models.export import export_student
 
-    cfg = _small("tiny")
+    cfg = _small("tiny", lift_upsample=lift_upsample)
     torch.manual_seed(0)
     st = CameraStudent(cfg).eval()
     K, T = nuscenes_rig(64, 96)

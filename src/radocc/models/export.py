@@ -27,7 +27,8 @@ class DeployedStudent(nn.Module):
         n = K.shape[0]
         h, w = student.image_size
         img_aug = torch.eye(3).expand(n, 3, 3) if img_aug is None else img_aug
-        fh, fw = -(-h // 16), -(-w // 16)
+        k = student.lift_upsample
+        fh, fw = -(-h // 16) * k, -(-w // 16) * k
         with torch.no_grad():
             pts = frustum_points(K[None], cam2ego[None], img_aug[None], torch.eye(4)[None], (fh, fw), (h, w), student.view.depths)
             index, inside = voxel_pool_index(pts, student.grid)
@@ -47,6 +48,8 @@ class DeployedStudent(nn.Module):
         b, n = images.shape[:2]
         c4, c5 = s.backbone(images.flatten(0, 1))
         f = s.neck(c4, c5)
+        if s.lift_upsample > 1:
+            f = torch.nn.functional.interpolate(f, scale_factor=s.lift_upsample, mode="bilinear", align_corners=False)
         x = s.view.net(f)
         d = self.depth_bins
         depth = x[:, :d].softmax(1)
