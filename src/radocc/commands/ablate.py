@@ -53,9 +53,8 @@ def _done(ckpt: Path, steps: int) -> bool:
 
 
 def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
-    from radocc.models.config import StudentConfig, TrainConfig, _build
-
     from radocc.engine.run import _tuples_to_lists
+    from radocc.models.config import StudentConfig, TrainConfig, _build
 
     student = _tuples_to_lists(dataclasses.asdict(base.student))
     student.update(variant.get("student", {}))

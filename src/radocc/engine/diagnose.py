@@ -16,6 +16,11 @@ import torch
 from torch import Tensor
 
 
+def spread(n: int, k: int) -> list[int]:
+    """At most ``k`` indices spread evenly over ``range(n)``, first and last included."""
+    return torch.linspace(0, n - 1, min(k, n)).round().long().tolist()
+
+
 def _entropy(weights, escaped, ray_indices, num_rays):
     w = weights.double().clamp(min=1e-12)
     h = torch.zeros(num_rays, dtype=torch.float64).index_add_(0, ray_indices, -w * w.log())
@@ -47,7 +52,7 @@ def diagnose(ckpts: dict[str, str], index: str, split: str = "val", teacher: str
                                              "escaped": 0.0} for n in ckpts}
     hit_total, ray_total = 0, 0
     g = torch.Generator().manual_seed(seed)
-    picks = torch.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().long().tolist()
+    picks = spread(len(ds), max_samples)
     for i in picks:
         batch = collate([ds[i]])
         h, w = batch["images"].shape[-2:]
@@ -132,7 +137,7 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     grid = scfg.grid.build()
     rd = rendered_distillation(grid, t)
     ds = OccDataset(index, "train", data_config(scfg, "distill", segments=t.lambda_sad > 0), train=True, seed=seed)
-    picks = torch.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().long().tolist()
+    picks = spread(len(ds), max_samples)
     sums: dict[str, dict[str, float]] = {}
     for j, i in enumerate(picks):
         batch = collate([ds[(1, i)]])
@@ -211,7 +216,7 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
         cfg, stage, state = load_checkpoint(path)
         model = build_model(cfg, stage, state, where=str(path)).eval()
         ds = OccDataset(index, split, data_config(cfg, stage, False), train=False)
-        picks = sorted({int(i * len(ds) / min(max_samples, len(ds))) for i in range(min(max_samples, len(ds)))})
+        picks = spread(len(ds), max_samples)
         n, right, free, p = (torch.zeros(len(ids), dtype=torch.float64) for _ in range(4))
         for i in picks:
             b = collate([ds[i]])
@@ -229,18 +234,16 @@ def lift_reach(cfg, index: str, split: str = "train", upsamples=(1, 2, 4), max_s
     """Share of each class's voxels inside mask_camera that at least one frustum point of the
     student's LSS lift falls into, for each ``lift_upsample`` (depth bins and image size from ``cfg``).
     A voxel no frustum point reaches gets no image feature before the 3D convolutions."""
-    import dataclasses
-
     from radocc.classes import OCC3D_CLASSES
     from radocc.data.dataset import OccDataset, collate
     from radocc.engine.run import data_config
+    from radocc.models.student import lift_feature_shape
     from radocc.ops.voxel_pool import frustum_points, voxel_pool_index
 
     grid, s = cfg.grid.build(), cfg.student
     depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
     ds = OccDataset(index, split, data_config(cfg, "baseline", False), train=False)
-    picks = sorted({int(i * len(ds) / min(max_samples, len(ds))) for i in range(min(max_samples, len(ds)))})
-    stride = 16
+    picks = spread(len(ds), max_samples)
     res = {}
     for up in upsamples:
         tot = torch.zeros(len(OCC3D_CLASSES), dtype=torch.float64)
@@ -248,7 +251,7 @@ def lift_reach(cfg, index: str, split: str = "train", upsamples=(1, 2, 4), max_s
         for i in picks:
             b = collate([ds[i]])
             H, W = b["images"].shape[-2:]
-            fh, fw = (-(-H // stride)) * up, (-(-W // stride)) * up
+            fh, fw = lift_feature_shape((H, W), up)
             pts = frustum_points(b["K"], b["cam2ego"], b["img_aug"], b["bda"], (fh, fw), (H, W), depths)
             idx, inside = voxel_pool_index(pts, grid)
             touched = torch.zeros(grid.num_voxels, dtype=torch.bool)

@@ -64,8 +64,9 @@ def depth_loss(depth_probs: Tensor, bins: Tensor) -> Tensor:
     return bce / fg.sum().clamp(min=1)
 
 
-def depth_targets(batch: dict, depth_cfg, feat_hw: tuple[int, int]) -> Tensor:
-    """(B, N, h, w) target bins (-1 = none) from each sample's keyframe LiDAR points (time lag 0)."""
+def depth_targets(batch: dict, student_cfg, feat_hw: tuple[int, int]) -> Tensor:
+    """(B, N, h, w) target bins (-1 = none) from each sample's keyframe LiDAR points (time lag 0);
+    the depth bins are ``student_cfg``'s (a :class:`~radocc.models.config.StudentConfig`)."""
     from radocc.ops.depth import depth_bin_index, depth_map_from_points
 
     image_hw = tuple(batch["images"].shape[-2:])
@@ -76,7 +77,7 @@ def depth_targets(batch: dict, depth_cfg, feat_hw: tuple[int, int]) -> Tensor:
             pts = pts[pts[:, 4] == 0]
         maps.append(depth_map_from_points(pts[:, :3].to(batch["K"].dtype), batch["K"][i], batch["cam2ego"][i],
                                           batch["img_aug"][i], batch["bda"][i], image_hw, feat_hw))
-    s = depth_cfg
+    s = student_cfg
     return depth_bin_index(torch.stack(maps), s.depth_min, s.depth_max, s.depth_step)
 
 

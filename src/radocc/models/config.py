@@ -39,9 +39,9 @@ class StudentConfig:
     lift_upsample: int = 1
     """Bilinear upsampling of the stride-16 features before the LSS lift (1 = BEVDet's stride 16). The
     lift casts one frustum ray per feature pixel, so small images leave most voxels unreached: at
-    64 x 176 and stride 16 (4 x 11 rays per view) the rays reach 7% of the manmade and 23% of the car
+    64 x 176 and stride 16 (4 x 11 rays per view) the rays reach 8% of the manmade and 23% of the car
     voxels in view (mini world, 8 training samples); an upsampling of 4 (16 x 44 rays, the angular density
-    of the paper's 256 x 704 input at stride 16) reaches 69% and 74% (`radocc diagnose --lift-reach 1,2,4`)."""
+    of the paper's 256 x 704 input at stride 16) reaches 68% and 79% (`radocc diagnose --lift-reach 1,2,4`)."""
     depth_min: float = 1.0
     """First depth bin (m), BEVDet: 1."""
     depth_max: float = 45.0

@@ -36,6 +36,13 @@ class LSSViewTransform(nn.Module):
         return voxel_pool(lifted, index, inside, b, self.grid), depth.view(b, n, -1, h, w)
 
 
+def lift_feature_shape(image_hw: tuple[int, int], lift_upsample: int = 1) -> tuple[int, int]:
+    """(h, w) of the feature map the LSS lift casts its rays from: stride 16 (rounded up, as the
+    backbone's strided convolutions do), times ``lift_upsample``."""
+    h, w = image_hw
+    return -(-h // 16) * lift_upsample, -(-w // 16) * lift_upsample
+
+
 class CameraStudent(nn.Module):
     """Camera-only occupancy model. ``forward`` takes images and camera geometry only (no LiDAR).
 
