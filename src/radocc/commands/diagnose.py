@@ -29,9 +29,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"share of each class's voxels in mask_camera that the lift's frustum points reach "
               f"({args.config}, {args.split}, {args.samples} samples)\n")
         print(lift_reach_table(res))
-        if args.json:
-            Path(args.json).write_text(json.dumps(res, indent=1))
-        return 0
+        return _write_json(args, res)
     if not args.ckpt:
         raise ValueError("--ckpt NAME=PATH is required (except with --lift-reach)")
     if args.balance:
@@ -45,9 +43,7 @@ def run(args: argparse.Namespace) -> int:
         res = loss_balance(pairs[name], pairs[args.teacher], args.data, overrides, max_samples=args.samples)
         print(balance_table(res, f"{name}: gradient of each loss term at the logits ({args.samples} training samples"
                                  f"{', ' + ', '.join(args.set) if args.set else ''})"))
-        if args.json:
-            Path(args.json).write_text(json.dumps(res, indent=1))
-        return 0
+        return _write_json(args, res)
     ckpts = {}
     for item in args.ckpt:
         if "=" not in item:
@@ -59,11 +55,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"voxels of each class inside mask_camera ({args.split}, {args.samples} samples): "
               "predicted right / predicted free / mean predicted probability of the class\n")
         print(reach_table(res))
-        if args.json:
-            Path(args.json).write_text(json.dumps(res, indent=1))
-        return 0
+        return _write_json(args, res)
     res = diagnose(ckpts, args.data, args.split, teacher=args.teacher, num_rays=args.rays, max_samples=args.samples)
     print(diagnose_table(res))
+    return _write_json(args, res)
+
+
+def _write_json(args: argparse.Namespace, res: dict) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
     return 0

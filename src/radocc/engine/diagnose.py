@@ -207,7 +207,7 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
     Samples are spread evenly over the split (at most ``max_samples``).
     """
     from radocc.data.dataset import OccDataset, collate
-    from radocc.engine.module import camera_inputs
+    from radocc.engine.module import predict_logits
     from radocc.engine.run import build_model, data_config, load_checkpoint
 
     ids = _class_index(classes)
@@ -216,17 +216,13 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
         cfg, stage, state = load_checkpoint(path)
         model = build_model(cfg, stage, state, where=str(path)).eval()
         ds = OccDataset(index, split, data_config(cfg, stage, False), train=False)
-        picks = spread(len(ds), max_samples)
-        n, right, free, p = (torch.zeros(len(ids), dtype=torch.float64) for _ in range(4))
-        for i in picks:
+        acc = torch.zeros(4, len(ids), dtype=torch.float64)  # voxels, right, free, summed p
+        for i in spread(len(ds), max_samples):
             b = collate([ds[i]])
-            with torch.no_grad():
-                logits = model(b["points"], **camera_inputs(b))["logits"] if stage == "teacher" else model(**camera_inputs(b))["logits"]
-            counts = reach_counts(logits[0], b["semantics"][0], b["mask_camera"][0], ids)
-            n, right, free, p = n + counts[0], right + counts[1], free + counts[2], p + counts[3]
-        out[name] = {cls: {"voxels": float(n[j]), "right": float(right[j] / n[j].clamp(min=1)),
-                           "free": float(free[j] / n[j].clamp(min=1)), "p_gt": float(p[j] / n[j].clamp(min=1))}
-                     for j, cls in enumerate(classes)}
+            acc += reach_counts(predict_logits(model, stage, b)[0], b["semantics"][0], b["mask_camera"][0], ids)
+        n = acc[0].clamp(min=1)
+        out[name] = {cls: {"voxels": float(acc[0, j]), "right": float(acc[1, j] / n[j]), "free": float(acc[2, j] / n[j]),
+                           "p_gt": float(acc[3, j] / n[j])} for j, cls in enumerate(classes)}
     return out
 
 
@@ -243,24 +239,20 @@ def lift_reach(cfg, index: str, split: str = "train", upsamples=(1, 2, 4), max_s
     grid, s = cfg.grid.build(), cfg.student
     depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
     ds = OccDataset(index, split, data_config(cfg, "baseline", False), train=False)
-    picks = spread(len(ds), max_samples)
-    res = {}
-    for up in upsamples:
-        tot = torch.zeros(len(OCC3D_CLASSES), dtype=torch.float64)
-        hit = torch.zeros_like(tot)
-        for i in picks:
-            b = collate([ds[i]])
-            H, W = b["images"].shape[-2:]
-            fh, fw = lift_feature_shape((H, W), up)
-            pts = frustum_points(b["K"], b["cam2ego"], b["img_aug"], b["bda"], (fh, fw), (H, W), depths)
+    tot = torch.zeros(len(OCC3D_CLASSES), dtype=torch.float64)
+    hit = {up: torch.zeros_like(tot) for up in upsamples}
+    for i in spread(len(ds), max_samples):  # each sample loaded once, for every upsampling
+        b = collate([ds[i]])
+        H, W = b["images"].shape[-2:]
+        sem, mask = b["semantics"][0].reshape(-1), b["mask_camera"][0].reshape(-1).bool()
+        tot += torch.bincount(sem[mask], minlength=len(OCC3D_CLASSES)).double()
+        for up in upsamples:
+            pts = frustum_points(b["K"], b["cam2ego"], b["img_aug"], b["bda"], lift_feature_shape((H, W), up), (H, W), depths)
             idx, inside = voxel_pool_index(pts, grid)
             touched = torch.zeros(grid.num_voxels, dtype=torch.bool)
             touched[idx[inside]] = True
-            sem, mask = b["semantics"][0].reshape(-1), b["mask_camera"][0].reshape(-1).bool()
-            tot += torch.bincount(sem[mask], minlength=len(OCC3D_CLASSES)).double()
-            hit += torch.bincount(sem[mask & touched], minlength=len(OCC3D_CLASSES)).double()
-        res[up] = {c: float(hit[k] / tot[k]) for k, c in enumerate(OCC3D_CLASSES) if tot[k] > 0}
-    return res
+            hit[up] += torch.bincount(sem[mask & touched], minlength=len(OCC3D_CLASSES)).double()
+    return {up: {c: float(hit[up][k] / tot[k]) for k, c in enumerate(OCC3D_CLASSES) if tot[k] > 0} for up in upsamples}
 
 
 def reach_table(res: dict) -> str:
