@@ -90,6 +90,21 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
     assert one["loss_occ"]["grad_ratio"] == pytest.approx(1.0) and one["loss_occ"]["cos_classes"] == pytest.approx(1.0)
     assert two["loss_kl"]["grad_ratio"] == pytest.approx(one["loss_kl"]["grad_ratio"] / 17, rel=1e-4)
     assert 0 < two["loss_rdc"]["grad_ratio"] < 2 * one["loss_rdc"]["grad_ratio"]
+    pushed = loss_balance(str(d_ckpt), str(t_ckpt), index, max_samples=1, classes=("driveable_surface",))
+    assert pushed["loss_occ"]["push_driveable_surface"] == pytest.approx(1.0)
+    assert pushed["loss_kl"]["grad_ratio"] == pytest.approx(one["loss_kl"]["grad_ratio"])
+    assert all(math.isfinite(r["push_driveable_surface"]) for r in pushed.values())
+    # through the parameters: the CE against itself is still 1 / 1 / 1, and each term is linear in its weight
+    p1 = loss_balance(str(d_ckpt), str(t_ckpt), index, max_samples=1, classes=("driveable_surface",), through="params")
+    p2 = loss_balance(str(d_ckpt), str(t_ckpt), index, {"lambda_kl": 20.0}, max_samples=1, classes=("driveable_surface",),
+                      through="params")
+    assert p1["loss_occ"]["grad_ratio"] == pytest.approx(1.0) and p1["loss_occ"]["cos_classes"] == pytest.approx(1.0)
+    assert p1["loss_occ"]["push_driveable_surface"] == pytest.approx(1.0)
+    assert p2["loss_kl"]["grad_ratio"] == pytest.approx(2 * p1["loss_kl"]["grad_ratio"], rel=1e-4)
+    assert p2["loss_kl"]["push_driveable_surface"] == pytest.approx(2 * p1["loss_kl"]["push_driveable_surface"], rel=1e-4)
+    assert p2["loss_rdc"]["push_driveable_surface"] == pytest.approx(p1["loss_rdc"]["push_driveable_surface"], rel=1e-6)
+    with pytest.raises(ValueError, match="through"):
+        loss_balance(str(d_ckpt), str(t_ckpt), index, max_samples=1, through="weights")
     # radocc diagnose --reach: shares of the class's voxels, both from the same voxels
     from radocc.engine.diagnose import class_reach
 
@@ -360,6 +375,28 @@ def test_reach_counts_by_hand():
     p_free = 1 / (2 + math.e)  # softmax(0, 0, 1)[0]
     torch.testing.assert_close(c[:, 0], torch.tensor([2.0, 1.0, 1.0, p_right + p_free], dtype=torch.float64))
     torch.testing.assert_close(c[:, 1], torch.tensor([1.0, 0.0, 1.0, p_free], dtype=torch.float64))
+
+
+def test_class_push_by_hand():
+    from radocc.engine.diagnose import class_push
+
+    torch.manual_seed(0)
+    logits = torch.randn(3, 2, 2, 1, dtype=torch.float64, requires_grad=True)  # classes 0, 1 and free (2)
+    sem = torch.tensor([[0, 0], [1, 2]]).view(2, 2, 1)
+    mask = torch.tensor([[True, False], [True, True]]).view(2, 2, 1)
+    # the gradient of -sum log p_y over the masked voxels: each voxel gains |e_y - p|^2
+    nll = -(logits.log_softmax(0).gather(0, sem[None]) * mask[None]).sum()
+    (g,) = torch.autograd.grad(nll, logits)
+    p = logits.detach().softmax(0)
+    gain = ((torch.nn.functional.one_hot(sem, 3).permute(3, 0, 1, 2) - p) ** 2).sum(0)
+    c = class_push(g, logits.detach(), sem, mask, [0, 1])
+    torch.testing.assert_close(c, torch.tensor([[1.0, 1.0], [float(gain[0, 0, 0]), float(gain[1, 0, 0])]], dtype=torch.float64))
+    # descending a loss that favours free lowers log p(label) on labelled voxels: a negative push
+    (g_free,) = torch.autograd.grad(-logits.log_softmax(0)[2].sum(), logits)
+    assert (class_push(g_free, logits.detach(), sem, mask, [0, 1])[1] < 0).all()
+    # a gradient on other voxels only pushes nothing; an absent class has no voxels
+    assert class_push(g * (sem != 0), logits.detach(), sem, mask, [0, 1])[1, 0] == 0
+    assert class_push(g, logits.detach(), sem, mask, [5]).tolist() == [[0.0], [0.0]]
 
 
 def test_lift_upsample_reaches_more_voxels(world):

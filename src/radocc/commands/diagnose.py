@@ -40,8 +40,11 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--balance needs --ckpt {args.teacher}=TEACHER and one student NAME=PATH")
         name = next(n for n in pairs if n != args.teacher)
         overrides = _train_overrides(args.set or [])
-        res = loss_balance(pairs[name], pairs[args.teacher], args.data, overrides, max_samples=args.samples)
-        print(balance_table(res, f"{name}: gradient of each loss term at the logits ({args.samples} training samples"
+        push = tuple(args.push.split(",")) if args.push else ()
+        res = loss_balance(pairs[name], pairs[args.teacher], args.data, overrides, max_samples=args.samples, classes=push,
+                           through=args.through)
+        where = "logits" if args.through == "logits" else "parameters"
+        print(balance_table(res, f"{name}: gradient of each loss term at the {where} ({args.samples} training samples"
                                  f"{', ' + ', '.join(args.set) if args.set else ''})"))
         return _write_json(args, res)
     ckpts = {}
@@ -97,6 +100,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--balance", action="store_true",
                    help="instead: each loss term's gradient at the student's logits vs the CE's, on training samples")
     p.add_argument("--set", action="append", help="with --balance: a [train] override KEY=VALUE, repeated")
+    p.add_argument("--push", default=None, metavar="CLASS,...",
+                   help="with --balance: per term, its push on these classes' log p(label) as a share of the CE's (negative = suppresses)")
+    p.add_argument("--through", choices=("logits", "params"), default="logits",
+                   help="with --balance: take the gradients at the student's logits (default) or at its parameters")
     p.add_argument("--reach", action="store_true",
                    help="instead: per class, the share of its voxels each model predicts right / free, and its mean probability")
     p.add_argument("--classes", default="car,manmade,vegetation", help="with --reach: comma-separated Occ3D class names")

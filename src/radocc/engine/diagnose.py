@@ -106,8 +106,32 @@ def diagnose_table(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def class_push(grad: Tensor, logits: Tensor, semantics: Tensor, mask: Tensor, class_ids: list[int]) -> Tensor:
+    """(2, K) float64 sums over each class's voxels inside ``mask``: the voxel count, and the
+    first-order gain in log p(label) there per unit step of gradient descent along ``grad``:
+    ``-<grad_v, e_y - softmax(z_v)>`` summed over the class's voxels v (``d log p_y / dz = e_y - p``).
+
+    Positive: a step against ``grad`` raises the labelled class's probability on those voxels;
+    negative: it lowers it (the term suppresses that class). For ``grad`` = the gradient of
+    ``-sum log p_y`` itself, each voxel gives ``|e_y - p|^2``.
+
+    Args:
+        grad, logits: (C+1, X, Y, Z); semantics: (X, Y, Z) int labels; mask: (X, Y, Z) bool.
+    """
+    p = logits.double().softmax(0)
+    g = grad.double()
+    out = torch.zeros(2, len(class_ids), dtype=torch.float64)
+    for j, c in enumerate(class_ids):
+        sel = (semantics == c) & mask.bool()
+        out[0, j] = sel.sum()
+        if bool(sel.any()):
+            gv, pv = g[:, sel], p[:, sel]  # (C+1, V)
+            out[1, j] = -(gv[c] - (gv * pv).sum(0)).sum()  # <g, e_c - p> = g_c - <g, p>
+    return out
+
+
 def loss_balance(student: str, teacher: str, index: str, train_overrides: dict | None = None, max_samples: int = 4,
-                 seed: int = 0) -> dict[str, dict[str, float]]:
+                 seed: int = 0, classes=(), through: str = "logits") -> dict[str, dict[str, float]]:
     """Are the loss scales sane? Each loss term's gradient at the student's logits, against the
     occupancy CE's, on augmented training batches of ``index``.
 
@@ -116,7 +140,16 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     with its weight. Per term: ``loss`` (weighted value), ``grad_ratio`` = |dL/dz| / |dL_occ/dz| over
     the whole logit volume z, and ``cos_classes`` = cosine between its gradient and the CE's on the
     non-free class logits (how much it pushes the classes the way the labels do). Averaged over the
-    samples. The ratio, not the loss value, says which term drives training: gradient clipping
+    samples. With ``classes`` (Occ3D names), also ``push_<class>``: the term's gain in log p(label)
+    on that class's voxels in the loss mask per unit descent step (:func:`class_push`), as a share of
+    the occupancy CE's gain there (summed over the samples first); negative = the term suppresses
+    the class.
+
+    ``through="params"`` takes every gradient at the student's parameters instead of its logits
+    (the model still in eval mode): ``grad_ratio`` and ``cos_classes`` are then over all parameters,
+    and ``push_<class>`` is ``-<dL/dtheta, d sum log p_y / dtheta>`` over the class's voxels, the
+    first-order change one SGD step on the term makes there, through the network's shared weights
+    (so it sees what a term's gradient on other voxels does to these). The ratio, not the loss value, says which term drives training: gradient clipping
     scales all terms together, so a term with ratio 100 leaves the CE ~1% of every update.
     """
     import dataclasses
@@ -127,6 +160,8 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     from radocc.engine.module import camera_inputs, occupancy_loss, predict_logits, rendered_distillation, select_mask
     from radocc.engine.run import build_model, data_config, load_checkpoint
 
+    if through not in ("logits", "params"):
+        raise ValueError(f"through must be 'logits' or 'params', got {through!r}")
     scfg, sstage, sstate = load_checkpoint(student)
     tcfg, tstage, tstate = load_checkpoint(teacher)
     if tstage != "teacher":
@@ -138,32 +173,72 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     rd = rendered_distillation(grid, t)
     ds = OccDataset(index, "train", data_config(scfg, "distill", segments=t.lambda_sad > 0), train=True, seed=seed)
     picks = spread(len(ds), max_samples)
+    ids = _class_index(classes) if classes else []
     sums: dict[str, dict[str, float]] = {}
+    pushes: dict[str, Tensor] = {}
     for j, i in enumerate(picks):
         batch = collate([ds[(1, i)]])
         with torch.no_grad():
             tz = predict_logits(tmodel, "teacher", batch)
-            z0 = smodel(**camera_inputs(batch))["logits"]
-        z = z0.detach().requires_grad_()
+        if through == "params":
+            params = [q for q in smodel.parameters() if q.requires_grad]
+            z = smodel(**camera_inputs(batch))["logits"]
+            z0 = z.detach()
+        else:
+            with torch.no_grad():
+                z0 = smodel(**camera_inputs(batch))["logits"]
+            z = z0.detach().requires_grad_()
+            params = [z]
+
+        def grad_of(value: Tensor) -> Tensor:
+            gs = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
+            return torch.cat([(torch.zeros_like(q) if g is None else g).flatten().double() for q, g in zip(params, gs)])
+
         terms = {"loss_occ": occupancy_loss(z, batch["semantics"], select_mask(batch, t.loss_mask), None)}
         terms.update(rd(tz, z, batch["K"], batch["cam2ego"], tuple(batch["images"].shape[-2:]), batch["img_aug"],
                         batch["bda"], segments=batch.get("segments"),
                         generator=torch.Generator().manual_seed(seed * 1_000_003 + j)))
-        grads = {k: torch.autograd.grad(v, z, retain_graph=True)[0] for k, v in terms.items()}
+        grads = {k: grad_of(v) for k, v in terms.items()}
         g_ce = grads["loss_occ"]
+        if ids:
+            mask = select_mask(batch, t.loss_mask)
+            mask = torch.ones_like(batch["semantics"], dtype=torch.bool) if mask is None else mask
+            if through == "params":
+                logp = z[0].log_softmax(0)
+                objs = []
+                for c in ids:
+                    sel = (batch["semantics"][0] == c) & mask[0].bool()
+                    objs.append(grad_of(logp[c][sel].sum()) if bool(sel.any()) else None)
+                for k, g in grads.items():
+                    gain = torch.tensor([0.0 if o is None else float(-(g @ o)) for o in objs], dtype=torch.float64)
+                    pushes[k] = pushes.get(k, 0) + gain
+            else:
+                for k, g in grads.items():
+                    pushes[k] = pushes.get(k, 0) + class_push(g.view_as(z0)[0], z0[0], batch["semantics"][0], mask[0], ids)[1]
         for k, g in grads.items():
             s = sums.setdefault(k, {"loss": 0.0, "grad_ratio": 0.0, "cos_classes": 0.0})
             s["loss"] += float(terms[k].detach())
             s["grad_ratio"] += float(g.norm() / g_ce.norm().clamp(min=1e-30))
-            s["cos_classes"] += float(F.cosine_similarity(g[:, :-1].flatten().double(), g_ce[:, :-1].flatten().double(), dim=0))
-    return {k: {m: v / len(picks) for m, v in s.items()} for k, s in sums.items()}
+            if through == "params":
+                s["cos_classes"] += float(F.cosine_similarity(g, g_ce, dim=0))
+            else:
+                gz, gcz = g.view_as(z0), g_ce.view_as(z0)
+                s["cos_classes"] += float(F.cosine_similarity(gz[:, :-1].flatten(), gcz[:, :-1].flatten(), dim=0))
+    res = {k: {m: v / len(picks) for m, v in s.items()} for k, s in sums.items()}
+    for k, push in pushes.items():
+        ce = pushes["loss_occ"]
+        for j, cls in enumerate(classes):
+            res[k][f"push_{cls}"] = float(push[j] / ce[j]) if float(ce[j]) != 0 else float("nan")
+    return res
 
 
 def balance_table(res: dict, title: str = "") -> str:
-    lines = [title + "\n" if title else "", "| term | weighted loss | gradient at the logits / CE's | cosine with CE (class logits) |",
-             "| --- | --- | --- | --- |"]
+    extra = [m for m in next(iter(res.values()), {}) if m.startswith("push_")]
+    lines = [title + "\n" if title else "", "| term | weighted loss | gradient norm / CE's | cosine with CE's gradient (at the logits: class logits only) |"
+             + "".join(f" push on {m[5:]} / CE's |" for m in extra), "| --- | --- | --- | --- |" + " --- |" * len(extra)]
     for k, r in res.items():
-        lines.append(f"| {k} | {r['loss']:.3f} | {r['grad_ratio']:.2f} | {r['cos_classes']:.3f} |")
+        lines.append(f"| {k} | {r['loss']:.3f} | {r['grad_ratio']:.2f} | {r['cos_classes']:.3f} |"
+                     + "".join(f" {r[m]:+.3f} |" for m in extra))
     return "\n".join(line for line in lines if line) + "\n"
 
 
