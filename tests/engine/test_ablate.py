@@ -48,14 +48,19 @@ def test_summary_is_mean_and_sample_std():
     assert "| baseline |  | 0,1 | 11.00 ± 1.41 | - |" in table and "| rdc |  | 0 | 13.00 | +2.00 |" in table
 
 
-@pytest.mark.slow
-def test_ablate_runs_caches_and_tabulates(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
     from radocc.data.index import build_index
     from radocc.data.synth import VERSION, synthesize
 
-    world = tmp_path / "world"
-    synthesize(world, scenes=2, frames=2, seed=11, progress=False)
-    build_index(world, VERSION, out=world / "index.json", progress=False)
+    root = tmp_path_factory.mktemp("ablate_world")
+    synthesize(root, scenes=2, frames=2, seed=11, progress=False)
+    build_index(root, VERSION, out=root / "index.json", progress=False)
+    return root
+
+
+@pytest.mark.slow
+def test_ablate_runs_caches_and_tabulates(world, tmp_path, capsys):
     cfg = tmp_path / "cfg.toml"
     cfg.write_text((VARIANTS.parent / "tiny.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
                    .replace("workers = 2", "workers = 0").replace("num_rays = 4096", "num_rays = 256"))
@@ -101,3 +106,29 @@ def test_init_must_name_a_variant_without_its_own_init(tmp_path):
     bad.write_text('[variants.a]\nstage = "baseline"\ninit = "b"\n[variants.b]\nstage = "baseline"\ninit = "a"\n')
     with pytest.raises(ValueError, match="init must name a variant"):
         load_variants(bad)
+
+
+@pytest.mark.slow
+def test_epoch_variant_is_done_only_at_its_resolved_length(world, tmp_path, capsys):
+    import torch
+
+    n_train = len(json.loads((world / "index.json").read_text())["splits"]["train"])
+    assert n_train > 1  # so the resolved length differs from --steps 1
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text((VARIANTS.parent / "tiny.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
+                   .replace("workers = 2", "workers = 0").replace("num_rays = 4096", "num_rays = 256"))
+    variants = tmp_path / "v.toml"
+    variants.write_text('[variants.base_e1]\nstage = "baseline"\ntrain = { epochs = 1 }\n')
+    args = argparse.Namespace(variants="base_e1", seeds="0", world=str(world), eval_index=None, split="val",
+                              teacher=None, out=str(tmp_path / "abl"), config=str(cfg), steps=1, threads=2, table=None,
+                              variants_file=str(variants), quiet=True, cached_only=False)
+    assert run(args) == 0
+    assert f"base_e1 seed 0: training (baseline, {n_train} steps)" in capsys.readouterr().out
+    ckpt = tmp_path / "abl" / "runs" / "base_e1-s0" / "last.ckpt"
+    assert torch.load(ckpt, map_location="cpu", weights_only=True)["global_step"] == n_train
+    assert run(args) == 0 and "base_e1 seed 0: cached" in capsys.readouterr().out
+    # a checkpoint short of the resolved length (an interrupted run) is trained again, not reused
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    state["global_step"] = n_train - 1
+    torch.save(state, ckpt)
+    assert run(args) == 0 and f"base_e1 seed 0: training (baseline, {n_train} steps)" in capsys.readouterr().out

@@ -133,6 +133,11 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
     stamp = teacher_stamp(teacher) if variant["stage"] == "distill" else None
     if init_stamp:
         stamp = (stamp or "") + init_stamp
+    if cfg.train.epochs > 0:  # the run's length is resolved from the training split, as train() does
+        from radocc.engine.run import steps_for_epochs
+
+        n_train = len(json.loads((world / "index.json").read_text())["splits"]["train"])
+        steps = steps_for_epochs(n_train, cfg.train.epochs, cfg.train.batch_size, 1)
     if same_config(meta.get("config"), cfg) and _done(ckpt, steps):
         legacy = "teacher_stamp" not in meta and meta.get("teacher", str(teacher)) == str(teacher)  # cached before stamps
         if meta.get("teacher_stamp") == stamp or legacy:
