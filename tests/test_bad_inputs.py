@@ -15,18 +15,15 @@ import pytest
 import torch
 
 from radocc.data.dataset import DataConfig, OccDataset
-from radocc.data.index import build_index, load_index
-from radocc.data.synth import PRESETS, VERSION, synthesize
+from radocc.data.index import load_index
+from radocc.data.synth import PRESETS
 
 GRID = PRESETS["mini"].grid
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    root = tmp_path_factory.mktemp("bad_world")
-    synthesize(root, scenes=2, frames=2, seed=21, progress=False)
-    build_index(root, VERSION, out=root / "index.json", progress=False)
-    return root
+def world(make_world):
+    return make_world("bad_world", seed=21)
 
 
 def _first(world):

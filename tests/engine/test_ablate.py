@@ -48,16 +48,10 @@ def test_summary_is_mean_and_sample_std():
     assert "| baseline |  | 0,1 | 11.00 ± 1.41 | - |" in table and "| rdc |  | 0 | 13.00 | +2.00 |" in table
 
 
+
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    from radocc.data.index import build_index
-    from radocc.data.synth import VERSION, synthesize
-
-    root = tmp_path_factory.mktemp("ablate_world")
-    synthesize(root, scenes=2, frames=2, seed=11, progress=False)
-    build_index(root, VERSION, out=root / "index.json", progress=False)
-    return root
-
+def world(tiny_world):
+    return tiny_world
 
 @pytest.mark.slow
 def test_ablate_runs_caches_and_tabulates(world, tmp_path, capsys):

@@ -6,8 +6,6 @@ import math
 import pytest
 import torch
 
-from radocc.data.index import build_index
-from radocc.data.synth import VERSION, synthesize
 from radocc.engine.module import OccupancyModule, lr_factor
 from radocc.engine.run import evaluate, evaluate_distributed, load_checkpoint, results_table, train
 from radocc.models import load_config
@@ -23,13 +21,10 @@ def _cfg():
     return dataclasses.replace(cfg, student=s, teacher=t, train=tr)
 
 
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    root = tmp_path_factory.mktemp("engine_world")
-    synthesize(root, scenes=2, frames=2, seed=11, progress=False)
-    build_index(root, VERSION, out=root / "index.json", progress=False)
-    return root
 
+@pytest.fixture(scope="module")
+def world(tiny_world):
+    return tiny_world
 
 def _losses(run_dir):
     import csv

@@ -9,8 +9,6 @@ import textwrap
 import pytest
 import torch
 
-from radocc.data.index import build_index
-from radocc.data.synth import VERSION, synthesize
 from radocc.engine.run import evaluate, train
 from radocc.models import load_config
 
@@ -25,11 +23,8 @@ def _cfg(**train):
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    root = tmp_path_factory.mktemp("fault_world")
-    synthesize(root, scenes=3, frames=2, seed=5, progress=False)  # 4 training samples
-    build_index(root, VERSION, out=root / "index.json", progress=False)
-    return root
+def world(make_world):
+    return make_world("fault_world", scenes=3, frames=2, seed=5)  # 4 training samples
 
 
 def _weights(ckpt):

@@ -140,17 +140,19 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     with its weight. Per term: ``loss`` (weighted value), ``grad_ratio`` = |dL/dz| / |dL_occ/dz| over
     the whole logit volume z, and ``cos_classes`` = cosine between its gradient and the CE's on the
     non-free class logits (how much it pushes the classes the way the labels do). Averaged over the
-    samples. With ``classes`` (Occ3D names), also ``push_<class>``: the term's gain in log p(label)
-    on that class's voxels in the loss mask per unit descent step (:func:`class_push`), as a share of
-    the occupancy CE's gain there (summed over the samples first); negative = the term suppresses
-    the class.
+    samples. The ratio, not the loss value, says which term drives training: gradient clipping
+    scales all terms together, so a term with ratio 100 leaves the CE ~1% of every update.
+
+    With ``classes`` (Occ3D names), also ``push_<class>``: the term's gain in log p(label) on that
+    class's voxels in the loss mask per unit descent step (:func:`class_push`), as a share of the
+    occupancy CE's gain there (summed over the samples first); negative = the term suppresses the
+    class.
 
     ``through="params"`` takes every gradient at the student's parameters instead of its logits
     (the model still in eval mode): ``grad_ratio`` and ``cos_classes`` are then over all parameters,
     and ``push_<class>`` is ``-<dL/dtheta, d sum log p_y / dtheta>`` over the class's voxels, the
-    first-order change one SGD step on the term makes there, through the network's shared weights
-    (so it sees what a term's gradient on other voxels does to these). The ratio, not the loss value, says which term drives training: gradient clipping
-    scales all terms together, so a term with ratio 100 leaves the CE ~1% of every update.
+    first-order change one SGD step on the term makes there through the network's shared weights
+    (so it sees what a term's gradient on other voxels does to these).
     """
     import dataclasses
 
