@@ -102,3 +102,26 @@ def test_bin_reduction_is_the_mean_over_ray_bin_terms():
     with pytest.raises(ValueError, match="kl reduction"):
         rdc_loss(wt, et, ws, es, RAY, reduction="sum")
 
+
+
+def test_ray_weights_give_the_weighted_mean_of_per_ray_kls():
+    wt, et, ws, es = _pair()
+    k0 = _kl([0.1, 0.6, 0.2, 0.1], [0.3, 0.3, 0.2, 0.2])
+    k1 = _kl([0.0, 0.5, 0.3, 0.2], [0.2, 0.2, 0.2, 0.4])
+    got = rdc_loss(wt, et, ws, es, RAY, smoothing=0.0, ray_weights=torch.tensor([3.0, 1.0]))
+    assert got.item() == pytest.approx((3 * k0 + k1) / 4, rel=1e-6)
+    ones = rdc_loss(wt, et, ws, es, RAY, ray_weights=torch.ones(2))
+    assert ones.item() == pytest.approx(rdc_loss(wt, et, ws, es, RAY).item(), rel=1e-7)
+    # a ray with no sample does not count, whatever its weight
+    ray = torch.tensor([0, 0, 0, 2, 2, 2])
+    three = rdc_loss(wt, torch.tensor([0.1, 0.5, 0.2]), ws, torch.tensor([0.2, 0.5, 0.4]), ray, smoothing=0.0,
+                     ray_weights=torch.tensor([3.0, 100.0, 1.0]))
+    assert three.item() == pytest.approx((3 * k0 + k1) / 4, rel=1e-6)
+    with pytest.raises(ValueError, match="ray_weights"):
+        rdc_loss(wt, et, ws, es, RAY, ray_weights=torch.ones(3))
+    w64 = ws.double().requires_grad_()
+    e64 = es.double().requires_grad_()
+    torch.autograd.gradcheck(
+        lambda a, b: rdc_loss(wt.double(), et.double(), a, b, RAY, ray_weights=torch.tensor([3.0, 1.0])), (w64, e64),
+        eps=1e-3, atol=1e-3, rtol=1e-2,  # the loss computes in float32 whatever its input
+    )

@@ -103,3 +103,51 @@ def test_bin_reduction_divides_rdc_by_bins_and_kl_by_classes():
     assert b["loss_rdc"].item() < a["loss_rdc"].item() / (counts.min().item() + 1) + 1e-6
     with pytest.raises(ValueError, match="kl_reduction"):
         RenderedDistillation(GRID, kl_reduction="sum")
+
+
+def test_ray_class_weights_by_hand():
+    from radocc.distill import ray_class_weights
+
+    # rays: car, car, road, escaped (its argmax would be car) -> groups of 2, 2, 1, 1
+    sem = torch.tensor([[5.0, 0.0], [4.0, 1.0], [0.0, 3.0], [9.0, 0.0]])
+    esc = torch.tensor([0.0, 0.1, 0.2, 0.9])
+    w = ray_class_weights(sem, esc, 1.0)
+    assert torch.allclose(w, torch.tensor([2 / 3, 2 / 3, 4 / 3, 4 / 3]))  # 1/n_g scaled to mean 1
+    assert torch.allclose(ray_class_weights(sem, esc, 0.0), torch.ones(4))
+    half = ray_class_weights(sem, esc, 0.5)
+    assert half.mean().item() == pytest.approx(1.0) and half[2] / half[0] == pytest.approx(2 ** 0.5)
+    assert ray_class_weights(sem[:0], esc[:0]).shape == (0,)
+    with pytest.raises(ValueError, match="power"):
+        ray_class_weights(sem, esc, -1.0)
+    with pytest.raises(ValueError, match="escaped"):
+        ray_class_weights(sem, esc[:3])
+
+
+def test_ray_balance_weights_rdc_and_kl_by_the_teachers_class_and_leaves_sad():
+    from radocc.distill import ray_class_weights, rdc_loss, semantic_kl_loss
+
+    K, T, seg = _batch()
+    t, s = _logits(0), _logits(1)
+    gen = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    plain = RenderedDistillation(GRID, num_rays=600, kl_reduction="bin")
+    a = plain(t, s, K, T, (H, W), segments=seg, generator=gen())
+    off = RenderedDistillation(GRID, num_rays=600, kl_reduction="bin", ray_balance=0.0)
+    assert all(off(t, s, K, T, (H, W), segments=seg, generator=gen())[k].item() == pytest.approx(v.item(), rel=1e-6)
+               for k, v in a.items())
+    bal = RenderedDistillation(GRID, num_rays=600, kl_reduction="bin", ray_balance=1.0, keep_renders=True)
+    b = bal(t, s, K, T, (H, W), segments=seg, generator=gen())
+    r = bal.last
+    w = ray_class_weights(r.teacher.semantics, r.teacher.escaped, 1.0)
+    assert w.max() > 2 * w.min()  # the classes are not balanced on these rays
+    args = (r.teacher.weights, r.teacher.escaped, r.student.weights, r.student.escaped, r.teacher.samples.ray_indices,
+            len(r.rays))
+    assert b["loss_rdc"].item() == pytest.approx(100 * rdc_loss(*args, reduction="bin", ray_weights=w).item(), rel=1e-5)
+    assert b["loss_kl"].item() == pytest.approx(
+        10 * semantic_kl_loss(r.teacher.semantics, r.student.semantics, "bin", w).item(), rel=1e-5)
+    assert b["loss_rdc"].item() != pytest.approx(a["loss_rdc"].item(), rel=1e-3)
+    assert b["loss_sad"].item() == pytest.approx(a["loss_sad"].item(), rel=1e-6)
+    # RDC alone: the teacher's semantics are rendered for the weights even though no semantic loss is on
+    rdc_only = RenderedDistillation(GRID, num_rays=600, lambda_sad=0, lambda_kl=0, ray_balance=1.0)
+    assert set(rdc_only(t, s, K, T, (H, W), generator=gen())) == {"loss_rdc"}
+    with pytest.raises(ValueError, match="ray_balance"):
+        RenderedDistillation(GRID, ray_balance=-0.5)

@@ -100,3 +100,20 @@ def test_semantic_kl_bin_reduction_equals_torch_kl_div_mean():
     assert SemanticKLLoss("bin")(st, ss).item() == pytest.approx(semantic_kl_loss(st, ss).item() / 17, rel=1e-5)
     with pytest.raises(ValueError, match="kl reduction"):
         semantic_kl_loss(st, ss, "sum")
+
+
+def test_semantic_kl_ray_weights_give_the_weighted_mean():
+    g = torch.Generator().manual_seed(3)
+    st, ss = torch.randn(5, 4, generator=g), torch.randn(5, 4, generator=g)
+    per_ray = torch.stack([semantic_kl_loss(st[i:i + 1], ss[i:i + 1]) for i in range(5)])
+    w = torch.tensor([1.0, 2.0, 0.0, 4.0, 1.0])
+    got = semantic_kl_loss(st, ss, ray_weights=w)
+    assert got.item() == pytest.approx(((per_ray * w).sum() / w.sum()).item(), rel=1e-6)
+    assert semantic_kl_loss(st, ss, "bin", w).item() == pytest.approx(got.item() / 4, rel=1e-6)
+    assert semantic_kl_loss(st, ss, ray_weights=torch.ones(5)).item() == pytest.approx(
+        semantic_kl_loss(st, ss).item(), rel=1e-7)
+    with pytest.raises(ValueError, match="ray_weights"):
+        semantic_kl_loss(st, ss, ray_weights=torch.ones(4))
+    ss64 = ss.double().requires_grad_()
+    torch.autograd.gradcheck(lambda q: semantic_kl_loss(st.double(), q, ray_weights=w.double()), (ss64,),
+                                 eps=1e-3, atol=1e-3, rtol=1e-2)  # computed in float32

@@ -9,7 +9,7 @@ from radocc.distill.baselines import (
     silog_loss,
 )
 from radocc.distill.rdc import KL_REDUCTIONS, RDC_VARIANTS, RDCLoss, rdc_loss
-from radocc.distill.rendered import DistillRenders, RenderedDistillation
+from radocc.distill.rendered import DistillRenders, RenderedDistillation, ray_class_weights
 from radocc.distill.rsc import (
     RSCLoss,
     SADLoss,
@@ -25,5 +25,5 @@ __all__ = [
     "rdc_loss", "RDCLoss", "RDC_VARIANTS", "KL_REDUCTIONS", "sad_loss", "SADLoss", "semantic_kl_loss", "SemanticKLLoss",
     "rsc_loss", "RSCLoss", "segment_embeddings", "segment_affinity", "prob_kd_loss", "ProbKDLoss",
     "feature_kd_loss", "FeatureKDLoss", "BEVDistillLoss", "silog_loss", "SILogLoss",
-    "RenderedDistillation", "DistillRenders",
+    "RenderedDistillation", "DistillRenders", "ray_class_weights",
 ]

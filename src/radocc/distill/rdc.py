@@ -37,6 +37,7 @@ def rdc_loss(
     temperature: float = 1.0,
     smoothing: float = 1e-6,
     reduction: str = "ray",
+    ray_weights: Tensor | None = None,
 ) -> Tensor:
     """KL(teacher || student) between ray termination distributions, averaged over rays.
 
@@ -55,8 +56,11 @@ def rdc_loss(
             mean, i.e. the mean over all (ray, bin) terms, as ``F.kl_div(reduction="mean")`` and
             mmdet's ``KnowledgeDistillationKLDivLoss`` (``.mean(1)``) compute it in the authors' code.
             The paper's loss weights were set with that convention.
+        ray_weights: (R,) non-negative weight of each ray, or None (all 1): the mean over rays becomes
+            sum_r w_r KL_r / sum_r w_r over the rays that have a sample (see
+            :func:`radocc.distill.ray_class_weights`).
     Returns:
-        () scalar, the mean over rays that have at least one sample (0 if none has).
+        () scalar, the (weighted) mean over rays that have at least one sample (0 if none has).
     """
     if variant not in RDC_VARIANTS:
         raise ValueError(f"rdc variant must be one of {RDC_VARIANTS}, got {variant!r}")
@@ -94,7 +98,12 @@ def rdc_loss(
         kl = _segment_sum(torch.exp(log_p) * (log_p - log_q), ray_indices, r)
     if reduction == "bin":
         kl = kl / (counts + (1 if variant == "kl" else 0)).clamp(min=1).to(kl.dtype)
-    return (kl * has).sum() / n_valid
+    if ray_weights is None:
+        return (kl * has).sum() / n_valid
+    if ray_weights.shape != (r,):
+        raise ValueError(f"ray_weights must be (R,) = ({r},), got {tuple(ray_weights.shape)}")
+    w = ray_weights.detach().to(kl.dtype) * has
+    return (kl * w).sum() / w.sum().clamp(min=1e-12)
 
 
 class RDCLoss(nn.Module):

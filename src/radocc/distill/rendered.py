@@ -23,7 +23,39 @@ from radocc.ops import (
 from radocc.ops.density import DENSITY_MODES
 from radocc.ops.rays import Rays
 
-__all__ = ["RenderedDistillation", "DistillRenders"]
+__all__ = ["RenderedDistillation", "DistillRenders", "ray_class_weights"]
+
+
+def ray_class_weights(semantics_teacher: Tensor, escaped_teacher: Tensor, power: float = 1.0) -> Tensor:
+    """Per-ray weights that balance the rays by the class the teacher renders on them.
+
+    Each ray is put in a group: the argmax of the teacher's rendered semantics, or one more group
+    for rays whose escaped mass is above 0.5 (the teacher sees nothing there). A ray in a group of
+    n_g rays gets n_g ** -power, and the weights are scaled to mean 1 over the rays: ``power=0`` is
+    the plain mean (every weight 1), ``power=1`` gives every group present the same total weight.
+    Not in the paper (an option outside it, off by default): with the plain mean the many rays
+    ending on the ground and the free space in front of it outweigh the few that end on objects.
+
+    Args:
+        semantics_teacher: (R, C) the teacher's rendered semantics (logits or probabilities).
+        escaped_teacher: (R,) the teacher's escaped mass T_{N+1} on the same rays.
+        power: >= 0.
+    Returns:
+        (R,) float32 weights, mean 1 (empty if R = 0), no gradient.
+    """
+    if not (power >= 0 and math.isfinite(power)):
+        raise ValueError(f"power must be a finite number >= 0, got {power}")
+    r, c = semantics_teacher.shape
+    if escaped_teacher.shape != (r,):
+        raise ValueError(f"escaped_teacher must be (R,) = ({r},), got {tuple(escaped_teacher.shape)}")
+    if r == 0:
+        return semantics_teacher.new_zeros(0, dtype=torch.float32)
+    with torch.no_grad():
+        group = semantics_teacher.float().argmax(-1)
+        group = torch.where(escaped_teacher > 0.5, torch.full_like(group, c), group)
+        counts = torch.bincount(group, minlength=c + 1).float()
+        w = counts[group].pow(-float(power))
+        return w * (r / w.sum())
 
 
 @dataclass
@@ -55,6 +87,9 @@ class RenderedDistillation(nn.Module):
         kl_reduction: ``"ray"`` (each KL averaged over rays, DESIGN.md) or ``"bin"`` (also divided by
             the number of bins: N + 1 for RDC, C for the semantic KL; the authors' code's convention,
             under which the paper's weights were chosen). See :func:`radocc.distill.rdc_loss`.
+        ray_balance: ``power`` of :func:`ray_class_weights` for the RDC and semantic-KL means over
+            rays (0 = the plain mean of the paper and DESIGN.md; 1 = every class the teacher renders
+            weighs the same); SAD is unchanged.
         free_index: channel of the free class.
     """
 
@@ -75,6 +110,7 @@ class RenderedDistillation(nn.Module):
         early_stop_eps: float = 1e-4,
         free_index: int = -1,
         keep_renders: bool = False,
+        ray_balance: float = 0.0,
     ) -> None:
         super().__init__()
         if density_mode not in DENSITY_MODES:
@@ -86,19 +122,20 @@ class RenderedDistillation(nn.Module):
         if num_rays <= 0:
             raise ValueError(f"num_rays must be positive, got {num_rays}")
         for name, value in (("lambda_rdc", lambda_rdc), ("lambda_sad", lambda_sad), ("lambda_kl", lambda_kl),
-                            ("lambda_silog", lambda_silog)):
+                            ("lambda_silog", lambda_silog), ("ray_balance", ray_balance)):
             if not (value >= 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value}")
         self.grid, self.num_rays, self.sampler, self.step_size = grid, num_rays, sampler, step_size
         self.density_mode, self.free_index, self.early_stop_eps = density_mode, free_index, early_stop_eps
         self.lambda_rdc, self.lambda_sad, self.lambda_kl, self.lambda_silog = lambda_rdc, lambda_sad, lambda_kl, lambda_silog
         self.rdc_variant, self.rdc_temperature, self.kl_reduction = rdc_variant, rdc_temperature, kl_reduction
-        self.keep_renders = keep_renders
+        self.keep_renders, self.ray_balance = keep_renders, ray_balance
         self.last: DistillRenders | None = None
 
-    def _render(self, logits: Tensor, samples) -> RenderOutput:
+    def _render(self, logits: Tensor, samples, need_sem: bool | None = None) -> RenderOutput:
         density = density_from_logits(logits, self.density_mode, self.free_index, self.grid.voxel_size[0])
-        need_sem = self.lambda_sad > 0 or self.lambda_kl > 0
+        if need_sem is None:
+            need_sem = self.lambda_sad > 0 or self.lambda_kl > 0
         semantics = semantics_from_logits(logits, self.free_index) if need_sem else None
         return render_samples(density, semantics, samples, self.early_stop_eps)
 
@@ -145,13 +182,15 @@ class RenderedDistillation(nn.Module):
         rays = rays_from_pixels(bi, vi, pix, K, cam2ego, img_aug, bda)
         samples = make_samples(rays, self.grid, self.sampler, self.step_size)
         with torch.no_grad():
-            teacher = self._render(teacher_logits.detach(), samples)
+            balance = self.ray_balance > 0 and (self.lambda_rdc > 0 or self.lambda_kl > 0)
+            teacher = self._render(teacher_logits.detach(), samples, need_sem=balance or None)
+            ray_w = ray_class_weights(teacher.semantics, teacher.escaped, self.ray_balance) if balance else None
         student = self._render(student_logits, samples)
         losses: dict[str, Tensor] = {}
         if self.lambda_rdc > 0:
             losses["loss_rdc"] = self.lambda_rdc * rdc_loss(
                 teacher.weights, teacher.escaped, student.weights, student.escaped, samples.ray_indices,
-                len(rays), self.rdc_variant, self.rdc_temperature, reduction=self.kl_reduction,
+                len(rays), self.rdc_variant, self.rdc_temperature, reduction=self.kl_reduction, ray_weights=ray_w,
             )
         seg_ids = None
         if segments is not None:
@@ -160,7 +199,7 @@ class RenderedDistillation(nn.Module):
         if self.lambda_sad > 0:
             losses["loss_sad"] = self.lambda_sad * sad_loss(teacher.semantics, student.semantics, seg_ids, bi * n + vi)
         if self.lambda_kl > 0:
-            losses["loss_kl"] = self.lambda_kl * semantic_kl_loss(teacher.semantics, student.semantics, self.kl_reduction)
+            losses["loss_kl"] = self.lambda_kl * semantic_kl_loss(teacher.semantics, student.semantics, self.kl_reduction, ray_w)
         if self.lambda_silog > 0:
             losses["loss_silog"] = self.lambda_silog * silog_loss(teacher.depth, student.depth, teacher.escaped < 0.5)
         self.last = DistillRenders(rays, teacher, student, seg_ids) if self.keep_renders else None

@@ -87,11 +87,13 @@ def sad_loss(
     return torch.stack(losses).mean()
 
 
-def semantic_kl_loss(semantics_teacher: Tensor, semantics_student: Tensor, reduction: str = "ray") -> Tensor:
+def semantic_kl_loss(semantics_teacher: Tensor, semantics_student: Tensor, reduction: str = "ray",
+                     ray_weights: Tensor | None = None) -> Tensor:
     """KL(softmax S^T || softmax S^S) over classes, averaged over rays. (R, C) each -> ().
 
     ``reduction="bin"`` divides by C as well (the mean over all (ray, class) terms, as
     ``F.kl_div(reduction="mean")`` in the authors' code); ``"ray"`` is DESIGN.md's per-ray mean.
+    ``ray_weights`` (R,), non-negative, or None: the mean over rays becomes sum_r w_r KL_r / sum_r w_r.
     """
     if reduction not in ("ray", "bin"):
         raise ValueError(f"kl reduction must be one of ('ray', 'bin'), got {reduction!r}")
@@ -99,7 +101,14 @@ def semantic_kl_loss(semantics_teacher: Tensor, semantics_student: Tensor, reduc
     log_q = F.log_softmax(semantics_student.float(), dim=-1)
     if log_q.shape[0] == 0:
         return log_q.sum() * 0.0
-    kl = (log_p.exp() * (log_p - log_q)).sum(-1).mean()
+    per_ray = (log_p.exp() * (log_p - log_q)).sum(-1)
+    if ray_weights is None:
+        kl = per_ray.mean()
+    else:
+        if ray_weights.shape != per_ray.shape:
+            raise ValueError(f"ray_weights must be (R,) = ({per_ray.shape[0]},), got {tuple(ray_weights.shape)}")
+        w = ray_weights.detach().to(per_ray.dtype)
+        kl = (per_ray * w).sum() / w.sum().clamp(min=1e-12)
     return kl / log_q.shape[1] if reduction == "bin" else kl
 
 

@@ -208,7 +208,8 @@ def rendered_distillation(grid, t) -> RenderedDistillation:
     """The :class:`RenderedDistillation` a ``[train]`` table (``TrainConfig``) describes."""
     return RenderedDistillation(grid, num_rays=t.num_rays, lambda_rdc=t.lambda_rdc, lambda_sad=t.lambda_sad,
                                 lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog, rdc_variant=t.rdc_variant,
-                                rdc_temperature=t.rdc_temperature, kl_reduction=t.kl_reduction)
+                                rdc_temperature=t.rdc_temperature, kl_reduction=t.kl_reduction,
+                                ray_balance=t.ray_balance)
 
 
 def oracle_logits(labels: Tensor, num_classes: int, margin: float = 10.0) -> Tensor:

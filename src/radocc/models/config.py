@@ -143,6 +143,12 @@ class TrainConfig:
     ``bin``: each ray's KL is also divided by its number of bins (N + 1 samples, C classes), the
     convention of the authors' code (``F.kl_div(reduction="mean")``, mmdet's KD loss), under which
     the paper's weights 100 / 10 / 10 were chosen."""
+    ray_balance: float = 0.0
+    """Not in the paper: weight each ray's RDC and rendered-semantics KL by n_g ** -ray_balance, n_g
+    the number of this step's rays on which the teacher renders the same class (or escapes), scaled
+    to mean 1 (``radocc.distill.ray_class_weights``). 0 = the plain mean over rays (paper, DESIGN.md);
+    1 = every class the teacher renders weighs the same, so the few rays ending on objects are not
+    outweighed by the many ending on the ground. SAD is unchanged."""
     lambda_sad: float = 10.0
     """SAD weight (0 = off)."""
     lambda_kl: float = 10.0
