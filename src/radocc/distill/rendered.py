@@ -132,10 +132,8 @@ class RenderedDistillation(nn.Module):
         self.keep_renders, self.ray_balance = keep_renders, ray_balance
         self.last: DistillRenders | None = None
 
-    def _render(self, logits: Tensor, samples, need_sem: bool | None = None) -> RenderOutput:
+    def _render(self, logits: Tensor, samples, need_sem: bool) -> RenderOutput:
         density = density_from_logits(logits, self.density_mode, self.free_index, self.grid.voxel_size[0])
-        if need_sem is None:
-            need_sem = self.lambda_sad > 0 or self.lambda_kl > 0
         semantics = semantics_from_logits(logits, self.free_index) if need_sem else None
         return render_samples(density, semantics, samples, self.early_stop_eps)
 
@@ -181,11 +179,12 @@ class RenderedDistillation(nn.Module):
         bi, vi, pix = sample_pixels(self.num_rays, b, n, h, w, mask=pixel_mask, generator=generator, device=K.device)
         rays = rays_from_pixels(bi, vi, pix, K, cam2ego, img_aug, bda)
         samples = make_samples(rays, self.grid, self.sampler, self.step_size)
+        need_sem = self.lambda_sad > 0 or self.lambda_kl > 0
+        balance = self.ray_balance > 0 and (self.lambda_rdc > 0 or self.lambda_kl > 0)
         with torch.no_grad():
-            balance = self.ray_balance > 0 and (self.lambda_rdc > 0 or self.lambda_kl > 0)
-            teacher = self._render(teacher_logits.detach(), samples, need_sem=balance or None)
+            teacher = self._render(teacher_logits.detach(), samples, need_sem or balance)
             ray_w = ray_class_weights(teacher.semantics, teacher.escaped, self.ray_balance) if balance else None
-        student = self._render(student_logits, samples)
+        student = self._render(student_logits, samples, need_sem)
         losses: dict[str, Tensor] = {}
         if self.lambda_rdc > 0:
             losses["loss_rdc"] = self.lambda_rdc * rdc_loss(
