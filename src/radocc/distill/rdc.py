@@ -26,6 +26,20 @@ def _segment_sum(values: Tensor, ray_indices: Tensor, num_rays: int) -> Tensor:
     return values.new_zeros(num_rays).index_add(0, ray_indices, values)
 
 
+def weighted_ray_mean(per_ray: Tensor, ray_weights: Tensor | None, valid: Tensor | None = None) -> Tensor:
+    """Mean of (R,) per-ray losses over the ``valid`` rays (all if None), each weighted by
+    ``ray_weights`` (R,), non-negative, no gradient (None = all 1): sum w_r l_r / sum w_r."""
+    r = per_ray.shape[0]
+    if ray_weights is not None and ray_weights.shape != (r,):
+        raise ValueError(f"ray_weights must be (R,) = ({r},), got {tuple(ray_weights.shape)}")
+    if ray_weights is None:  # the plain mean, computed as it always was (bit for bit)
+        return per_ray.mean() if valid is None else (per_ray * valid).sum() / valid.sum()
+    w = ray_weights.detach().to(per_ray.dtype)
+    if valid is not None:
+        w = w * valid
+    return (per_ray * w).sum() / w.sum().clamp(min=1e-12)
+
+
 def rdc_loss(
     weights_teacher: Tensor,
     escaped_teacher: Tensor,
@@ -98,12 +112,7 @@ def rdc_loss(
         kl = _segment_sum(torch.exp(log_p) * (log_p - log_q), ray_indices, r)
     if reduction == "bin":
         kl = kl / (counts + (1 if variant == "kl" else 0)).clamp(min=1).to(kl.dtype)
-    if ray_weights is None:
-        return (kl * has).sum() / n_valid
-    if ray_weights.shape != (r,):
-        raise ValueError(f"ray_weights must be (R,) = ({r},), got {tuple(ray_weights.shape)}")
-    w = ray_weights.detach().to(kl.dtype) * has
-    return (kl * w).sum() / w.sum().clamp(min=1e-12)
+    return weighted_ray_mean(kl, ray_weights, has)
 
 
 class RDCLoss(nn.Module):

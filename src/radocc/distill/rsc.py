@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from radocc.distill.rdc import weighted_ray_mean
+
 __all__ = [
     "segment_embeddings",
     "segment_affinity",
@@ -101,14 +103,7 @@ def semantic_kl_loss(semantics_teacher: Tensor, semantics_student: Tensor, reduc
     log_q = F.log_softmax(semantics_student.float(), dim=-1)
     if log_q.shape[0] == 0:
         return log_q.sum() * 0.0
-    per_ray = (log_p.exp() * (log_p - log_q)).sum(-1)
-    if ray_weights is None:
-        kl = per_ray.mean()
-    else:
-        if ray_weights.shape != per_ray.shape:
-            raise ValueError(f"ray_weights must be (R,) = ({per_ray.shape[0]},), got {tuple(ray_weights.shape)}")
-        w = ray_weights.detach().to(per_ray.dtype)
-        kl = (per_ray * w).sum() / w.sum().clamp(min=1e-12)
+    kl = weighted_ray_mean((log_p.exp() * (log_p - log_q)).sum(-1), ray_weights)
     return kl / log_q.shape[1] if reduction == "bin" else kl
 
 
