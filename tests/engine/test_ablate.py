@@ -48,6 +48,19 @@ def test_summary_is_mean_and_sample_std():
     assert "| baseline |  | 0,1 | 11.00 ± 1.41 | - |" in table and "| rdc |  | 0 | 13.00 | +2.00 |" in table
 
 
+def test_ablation_figure_draws_the_means_of_the_summary(tmp_path):
+    from radocc.vis.figures import ablation_figure
+
+    rows = {"baseline": [{"miou": 10.0, "lidarseg_miou": 5.0, "seed": 0}, {"miou": 12.0, "lidarseg_miou": 7.0, "seed": 1}],
+            "rdc": [{"miou": 13.0, "lidarseg_miou": 6.0, "seed": 0}, {"miou": float("nan"), "lidarseg_miou": 9.0, "seed": 1}]}
+    _, summary = summarize(rows, {"baseline": {}, "rdc": {}}, "val")
+    assert summary["rdc"]["lidarseg"] == [6.0, 9.0]
+    drawn = ablation_figure(summary, tmp_path / "a.png")
+    assert drawn["miou"] == [11.0, 13.0]  # an undefined mIoU (nan) is left out of its mean, as in the table
+    assert drawn["lidarseg"] == [6.0, 7.5]
+    assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 
 @pytest.fixture(scope="module")
 def world(tiny_world):
@@ -68,6 +81,7 @@ def test_ablate_runs_caches_and_tabulates(world, tmp_path, capsys):
     assert json.loads(meta["config"])["train"]["lambda_rdc"] == 0.0 and json.loads(meta["config"])["train"]["seed"] == 1
     # a second sitting reuses every run and evaluation, and the table is the same
     table = (tmp_path / "abl" / "ablation.md").read_text()
+    assert (tmp_path / "abl" / "ablation.png").read_bytes()[:4] == b"\x89PNG"  # the bars beside the table
     assert run(args) == 0
     second = capsys.readouterr().out
     assert ": training (" not in second and second.count(": cached") == 4

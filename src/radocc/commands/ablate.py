@@ -4,7 +4,7 @@ Variants come from ``configs/ablations.toml`` (a stage plus [train] and [student
 run lives in ``OUT/runs/<variant>-s<seed>/`` with its resolved config (``config.json``), its
 checkpoint and its evaluations (``eval-<split>.json``); a finished run or evaluation is never redone,
 so the table can be filled over several sittings. All students share one frozen teacher. The table
-(``OUT/ablation.md`` / ``.json``) gives mean and sample standard deviation over the seeds that are done.
+(``OUT/ablation.md`` / ``.json``, bars in ``.png``) gives mean and sample standard deviation over the seeds that are done.
 """
 from __future__ import annotations
 
@@ -196,7 +196,7 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str) -> tuple[
         lm, lsd = ms([r["lidarseg_miou"] for r in rs])
         seeds = sorted(r["seed"] for r in rs)
         out[name] = {"seeds": seeds, "miou_mean": m, "miou_std": sd, "lidarseg_mean": lm, "lidarseg_std": lsd,
-                     "miou": [r["miou"] for r in rs]}
+                     "miou": [r["miou"] for r in rs], "lidarseg": [r["lidarseg_miou"] for r in rs]}
         delta = f"{m - base:+.2f}" if base == base and m == m and name != "baseline" else "-"
         lines.append(f"| {name} | {variants[name].get('about', '')} | {','.join(map(str, seeds))} | {fmt(m, sd)} | {delta} | "
                      f"{fmt(lm, lsd)} |")
@@ -263,10 +263,15 @@ def run(args: argparse.Namespace) -> int:
     (out / f"{stem}.md").write_text(table)
     (out / f"{stem}.json").write_text(json.dumps({"steps": steps, "split": args.split, "eval_index": str(eval_index),
                                                   "variants": summary, "compute_seconds": cost}, indent=1))
+    if summary:
+        from radocc.vis.figures import ablation_figure
+
+        ablation_figure(summary, out / f"{stem}.png", f"{args.split} of {eval_index}: mean ± sample std over seeds "
+                        "(dots: seeds; band: baseline ± 2 std)")
     print()
     print(table)
     print(f"this sitting {(time.perf_counter() - started) / 60:.1f} min; all cached runs in the table cost "
-          f"{cost / 60:.1f} min of this machine. Table: {out / (stem + '.md')}")
+          f"{cost / 60:.1f} min of this machine. Table: {out / (stem + '.md')}, figure: {out / (stem + '.png')}")
     return 0
 
 
