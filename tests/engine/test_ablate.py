@@ -81,7 +81,7 @@ def test_ablate_runs_caches_and_tabulates(world, tmp_path, capsys):
     assert json.loads(meta["config"])["train"]["lambda_rdc"] == 0.0 and json.loads(meta["config"])["train"]["seed"] == 1
     # a second sitting reuses every run and evaluation, and the table is the same
     table = (tmp_path / "abl" / "ablation.md").read_text()
-    assert (tmp_path / "abl" / "ablation.png").read_bytes()[:4] == b"\x89PNG"  # the bars beside the table
+    assert (tmp_path / "abl" / "ablation.png").read_bytes()[:4] == b"\x89PNG"  # the figure beside the table
     assert run(args) == 0
     second = capsys.readouterr().out
     assert ": training (" not in second and second.count(": cached") == 4

@@ -4,7 +4,7 @@ Variants come from ``configs/ablations.toml`` (a stage plus [train] and [student
 run lives in ``OUT/runs/<variant>-s<seed>/`` with its resolved config (``config.json``), its
 checkpoint and its evaluations (``eval-<split>.json``); a finished run or evaluation is never redone,
 so the table can be filled over several sittings. All students share one frozen teacher. The table
-(``OUT/ablation.md`` / ``.json``, bars in ``.png``) gives mean and sample standard deviation over the seeds that are done.
+(``OUT/ablation.md`` / ``.json``, a dot plot in ``.png``) gives mean and sample standard deviation over the seeds that are done.
 """
 from __future__ import annotations
 

@@ -81,35 +81,36 @@ def synth_frame_figure(images: dict, lidar_ego: np.ndarray, lidar_cls: np.ndarra
 
 
 def ablation_figure(summary: dict, out: Path, title: str = "") -> dict[str, list[float]]:
-    """Bars of an ablation table: mean over seeds with the sample std, each seed as a dot.
+    """An ablation table as a dot plot: mean over seeds (square) with the sample std, each seed a dot.
 
     ``summary`` is :func:`radocc.commands.ablate.summarize`'s second value: variant -> {"miou": [per seed],
-    "lidarseg": [per seed], ...}. Two panels, Occ3D mIoU and lidarseg mIoU; the baseline's mean is a
-    dashed line and its mean +- 2 std (the issue's bar for a gain) a shaded band. Returns, per panel, the
-    bar lengths as drawn (read back from the axes), in the order of ``summary``.
+    "lidarseg": [per seed], ...}. Two panels, Occ3D mIoU and lidarseg mIoU, each zoomed to its values (a bar
+    from zero would hide differences of tenths); the baseline's mean is a dashed line and its mean +- 2 std
+    (the issue's bar for a gain) a shaded band. Returns, per panel, the means as drawn (read back from the
+    axes), in the order of ``summary``.
     """
     names = list(summary)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 0.42 * len(names) + 1.4), sharey=True, squeeze=False)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 0.36 * len(names) + 1.4), sharey=True, squeeze=False)
     drawn: dict[str, list[float]] = {}
     y = np.arange(len(names))[::-1]
     for ax, key, label in zip(axes[0], ("miou", "lidarseg"), ("Occ3D mIoU (%)", "lidarseg mIoU (%)")):
         vals = [[v for v in summary[n].get(key, []) if v == v] for n in names]
-        means = [float(np.mean(v)) if v else 0.0 for v in vals]
+        means = [float(np.mean(v)) if v else float("nan") for v in vals]
         stds = [float(np.std(v, ddof=1)) if len(v) > 1 else 0.0 for v in vals]
-        colors = ["0.55" if n == "baseline" else "tab:blue" for n in names]
-        bars = ax.barh(y, means, xerr=stds, color=colors, alpha=0.8, capsize=3)
-        for yi, v in zip(y, vals):
-            ax.plot(v, [yi] * len(v), "k.", ms=4)
         if "baseline" in summary and vals[names.index("baseline")]:
             b = vals[names.index("baseline")]
             bm, bs = float(np.mean(b)), (float(np.std(b, ddof=1)) if len(b) > 1 else 0.0)
             ax.axvline(bm, color="0.3", ls="--", lw=1)
-            ax.axvspan(bm - 2 * bs, bm + 2 * bs, color="0.5", alpha=0.15, lw=0)
+            ax.axvspan(bm - 2 * bs, bm + 2 * bs, color="0.5", alpha=0.2, lw=0)
+        for yi, v, n in zip(y, vals, names):
+            ax.plot(v, [yi] * len(v), ".", color="0.35" if n == "baseline" else "tab:blue", ms=5, alpha=0.7)
+        line = ax.errorbar(means, y, xerr=stds, fmt="s", color="k", ms=5, capsize=3, lw=1)
         ax.set_xlabel(label)
         ax.grid(axis="x", alpha=0.3)
-        drawn[key] = [float(p.get_width()) for p in bars.patches]
+        drawn[key] = [float(x) for x in line.lines[0].get_xdata()]
     axes[0, 0].set_yticks(y)
     axes[0, 0].set_yticklabels([f"{n} ({len(summary[n].get('miou', []))})" for n in names], fontsize=8)
+    axes[0, 0].set_ylim(-0.6, len(names) - 0.4)
     fig.suptitle(title or "mean ± sample std over seeds (dots: seeds; band: baseline ± 2 std)", fontsize=9)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110, bbox_inches="tight")
