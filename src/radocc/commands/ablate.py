@@ -266,8 +266,7 @@ def run(args: argparse.Namespace) -> int:
     if summary:
         from radocc.vis.figures import ablation_figure
 
-        ablation_figure(summary, out / f"{stem}.png", f"{args.split} of {eval_index}: mean ± sample std over seeds "
-                        "(dots: seeds; band: baseline ± 2 std)")
+        ablation_figure(summary, out / f"{stem}.png", f"{args.split} of {eval_index}")
     print()
     print(table)
     print(f"this sitting {(time.perf_counter() - started) / 60:.1f} min; all cached runs in the table cost "

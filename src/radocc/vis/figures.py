@@ -83,8 +83,9 @@ def synth_frame_figure(images: dict, lidar_ego: np.ndarray, lidar_cls: np.ndarra
 def ablation_figure(summary: dict, out: Path, title: str = "") -> dict[str, list[float]]:
     """An ablation table as a dot plot: mean over seeds (square) with the sample std, each seed a dot.
 
-    ``summary`` is :func:`radocc.commands.ablate.summarize`'s second value: variant -> {"miou": [per seed],
-    "lidarseg": [per seed], ...}. Two panels, Occ3D mIoU and lidarseg mIoU, each zoomed to its values (a bar
+    ``summary`` is :func:`radocc.commands.ablate.summarize`'s second value: variant -> {"miou_mean",
+    "miou_std", "lidarseg_mean", "lidarseg_std", "miou": [per seed], "lidarseg": [per seed], ...}; the
+    means and stds are drawn as the table computed them. Two panels, Occ3D mIoU and lidarseg mIoU, each zoomed to its values (a bar
     from zero would hide differences of tenths); the baseline's mean is a dashed line and its mean +- 2 std
     (the issue's bar for a gain) a shaded band. Returns, per panel, the means as drawn (read back from the
     axes), in the order of ``summary``.
@@ -94,15 +95,15 @@ def ablation_figure(summary: dict, out: Path, title: str = "") -> dict[str, list
     drawn: dict[str, list[float]] = {}
     y = np.arange(len(names))[::-1]
     for ax, key, label in zip(axes[0], ("miou", "lidarseg"), ("Occ3D mIoU (%)", "lidarseg mIoU (%)")):
-        vals = [[v for v in summary[n].get(key, []) if v == v] for n in names]
-        means = [float(np.mean(v)) if v else float("nan") for v in vals]
-        stds = [float(np.std(v, ddof=1)) if len(v) > 1 else 0.0 for v in vals]
-        if "baseline" in summary and vals[names.index("baseline")]:
-            b = vals[names.index("baseline")]
-            bm, bs = float(np.mean(b)), (float(np.std(b, ddof=1)) if len(b) > 1 else 0.0)
+        means = [summary[n][f"{key}_mean"] for n in names]
+        stds = [summary[n][f"{key}_std"] if summary[n][f"{key}_std"] == summary[n][f"{key}_std"] else 0.0
+                for n in names]  # one seed: no spread to draw
+        if "baseline" in summary and means[names.index("baseline")] == means[names.index("baseline")]:
+            bm, bs = means[names.index("baseline")], stds[names.index("baseline")]
             ax.axvline(bm, color="0.3", ls="--", lw=1)
             ax.axvspan(bm - 2 * bs, bm + 2 * bs, color="0.5", alpha=0.2, lw=0)
-        for yi, v, n in zip(y, vals, names):
+        for yi, n in zip(y, names):
+            v = [x for x in summary[n].get(key, []) if x == x]
             ax.plot(v, [yi] * len(v), ".", color="0.35" if n == "baseline" else "tab:blue", ms=5, alpha=0.7)
         line = ax.errorbar(means, y, xerr=stds, fmt="s", color="k", ms=5, capsize=3, lw=1)
         ax.set_xlabel(label)
@@ -111,7 +112,8 @@ def ablation_figure(summary: dict, out: Path, title: str = "") -> dict[str, list
     axes[0, 0].set_yticks(y)
     axes[0, 0].set_yticklabels([f"{n} ({len(summary[n].get('miou', []))})" for n in names], fontsize=8)
     axes[0, 0].set_ylim(-0.6, len(names) - 0.4)
-    fig.suptitle(title or "mean ± sample std over seeds (dots: seeds; band: baseline ± 2 std)", fontsize=9)
+    legend = "mean ± sample std over seeds (dots: seeds; band: baseline ± 2 std)"
+    fig.suptitle(f"{title}: {legend}" if title else legend, fontsize=9)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110, bbox_inches="tight")
     plt.close(fig)
