@@ -70,7 +70,7 @@ def world(tiny_world):
 def test_ablate_runs_caches_and_tabulates(world, tmp_path, capsys):
     cfg = tmp_path / "cfg.toml"
     cfg.write_text((VARIANTS.parent / "tiny.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
-                   .replace("workers = 2", "workers = 0").replace("num_rays = 4096", "num_rays = 256"))
+                   .replace("num_rays = 4096", "num_rays = 256"))
     args = argparse.Namespace(variants="baseline,rsc", seeds="0,1", world=str(world), eval_index=None, split="val",
                               teacher=None, out=str(tmp_path / "abl"), config=str(cfg), steps=2, threads=2, table=None,
                               variants_file=str(VARIANTS), quiet=True, cached_only=False)
@@ -124,7 +124,7 @@ def test_epoch_variant_is_done_only_at_its_resolved_length(world, tmp_path, caps
     assert n_train > 1  # so the resolved length differs from --steps 1
     cfg = tmp_path / "cfg.toml"
     cfg.write_text((VARIANTS.parent / "tiny.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
-                   .replace("workers = 2", "workers = 0").replace("num_rays = 4096", "num_rays = 256"))
+                   .replace("num_rays = 4096", "num_rays = 256"))
     variants = tmp_path / "v.toml"
     variants.write_text('[variants.base_e1]\nstage = "baseline"\ntrain = { epochs = 1 }\n')
     args = argparse.Namespace(variants="base_e1", seeds="0", world=str(world), eval_index=None, split="val",
@@ -140,3 +140,32 @@ def test_epoch_variant_is_done_only_at_its_resolved_length(world, tmp_path, caps
     state["global_step"] = n_train - 1
     torch.save(state, ckpt)
     assert run(args) == 0 and f"base_e1 seed 0: training (baseline, {n_train} steps)" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_epoch_variant_that_skips_bad_samples_is_cached_at_the_length_it_trained(world, tmp_path, capsys):
+    import torch
+
+    idx = json.loads((world / "index.json").read_text())
+    n_train = len(idx["splits"]["train"])
+    assert n_train >= 2  # one stays good
+    bad = tmp_path / "trunc.npz"
+    bad.write_bytes(b"PK\x03\x04 truncated")
+    idx["splits"]["train"][0]["occ3d"] = str(bad)
+    shortened = tmp_path / "w"
+    shortened.mkdir()
+    (shortened / "index.json").write_text(json.dumps(idx))
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text((VARIANTS.parent / "tiny.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
+                   .replace("num_rays = 4096", "num_rays = 256 \nskip_bad_samples = true"))  # the shared teacher too
+    variants = tmp_path / "v.toml"
+    variants.write_text('[variants.base_e1]\nstage = "baseline"\ntrain = { epochs = 1 }\n')
+    args = argparse.Namespace(variants="base_e1", seeds="0", world=str(shortened), eval_index=None, split="val",
+                              teacher=None, out=str(tmp_path / "abl"), config=str(cfg), steps=1, threads=2, table=None,
+                              variants_file=str(variants), quiet=True, cached_only=False)
+    assert run(args) == 0
+    assert f"base_e1 seed 0: training (baseline, up to {n_train} steps, less the bad samples skipped)" in capsys.readouterr().out
+    ckpt = tmp_path / "abl" / "runs" / "base_e1-s0" / "last.ckpt"
+    assert torch.load(ckpt, map_location="cpu", weights_only=True)["global_step"] == n_train - 1
+    # before, the rerun compared n_train - 1 steps with the full split's n_train and trained it again
+    assert run(args) == 0 and "base_e1 seed 0: cached" in capsys.readouterr().out

@@ -41,13 +41,18 @@ def load_variants(path: str | Path) -> tuple[dict, dict]:
     return variants, groups
 
 
-def _done(ckpt: Path, steps: int) -> bool:
+def _done(ckpt: Path, steps: int | None) -> bool:
+    """Whether ``ckpt`` finished a run of ``steps`` steps; ``None``: of the length the run itself resolved
+    and recorded in the checkpoint's config (an epoch-based run that skipped bad samples)."""
     import torch
 
     if not ckpt.exists():
         return False
     try:
-        return int(torch.load(ckpt, map_location="cpu", weights_only=True).get("global_step", -1)) >= steps
+        state = torch.load(ckpt, map_location="cpu", weights_only=True)
+        if steps is None:
+            steps = int(state["hyper_parameters"]["config"]["train"]["max_steps"])
+        return int(state.get("global_step", -1)) >= steps
     except Exception:
         return False
 
@@ -138,7 +143,9 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
 
         n_train = len(json.loads((world / "index.json").read_text())["splits"]["train"])
         steps = steps_for_epochs(n_train, cfg.train.epochs, cfg.train.batch_size, 1)
-    if same_config(meta.get("config"), cfg) and _done(ckpt, steps):
+    # skipping bad samples shortens an epoch-based run by an amount only train() knows: trust its record
+    done_at = None if cfg.train.epochs > 0 and cfg.train.skip_bad_samples else steps
+    if same_config(meta.get("config"), cfg) and _done(ckpt, done_at):
         legacy = "teacher_stamp" not in meta and meta.get("teacher", str(teacher)) == str(teacher)  # cached before stamps
         if meta.get("teacher_stamp") == stamp or legacy:
             if "teacher_stamp" not in meta:
@@ -149,7 +156,8 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
         print(f"  {name} seed {seed}: the teacher changed since the cached run; retraining")
     if meta.get("config") is not None:
         print(f"  {name} seed {seed}: config changed since the cached run; retraining")
-    print(f"{prefix}{name} seed {seed}: training ({variant['stage']}, {steps} steps)", flush=True)
+    length = f"{steps} steps" if done_at is not None else f"up to {steps} steps, less the bad samples skipped"
+    print(f"{prefix}{name} seed {seed}: training ({variant['stage']}, {length})", flush=True)
     t0 = time.perf_counter()
     train(cfg, str(world / "index.json"), variant["stage"], run_dir,
           teacher_ckpt=str(teacher) if variant["stage"] == "distill" else None, progress=progress)
