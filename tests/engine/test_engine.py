@@ -1,6 +1,7 @@
 """Two-stage training on the tiny synthetic world (nerfstudio-style: every method trains a few steps)
 and evaluation, one process vs two (torch.distributed, gloo)."""
 import dataclasses
+import json
 import math
 
 import pytest
@@ -108,6 +109,23 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
         drv = r[name]["driveable_surface"]
         assert drv["voxels"] > 0 and 0 <= drv["right"] + drv["free"] <= 1 and 0 <= drv["p_gt"] <= 1
     assert r["teacher"]["driveable_surface"]["voxels"] == r["baseline"]["driveable_surface"]["voxels"]
+
+
+def test_loader_processes_change_the_speed_not_the_weights(world, tmp_path):
+    # which is why the tiny preset loads in the training process and `radocc ablate` ignores
+    # train.workers when it compares a cached run's config
+    from radocc.commands.ablate import same_config
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=3))
+    two = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, workers=2))
+    index = str(world / "index.json")
+    a = load_checkpoint(train(cfg, index, "baseline", tmp_path / "w0", progress=False))[2]
+    b = load_checkpoint(train(two, index, "baseline", tmp_path / "w2", progress=False))[2]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert same_config(json.dumps(dataclasses.asdict(two)), cfg)
+    other = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lr=1e-4))
+    assert not same_config(json.dumps(dataclasses.asdict(two)), other)
 
 
 def test_init_from_starts_a_run_from_a_trained_student(world, tmp_path):

@@ -94,7 +94,9 @@ def ensure_slic(world: Path) -> Path:
 
 def same_config(cached_json: str | None, cfg) -> bool:
     """Whether a cached run's config equals ``cfg``; fields added to the config since the run was
-    cached count as their defaults."""
+    cached count as their defaults, and ``train.workers`` is not compared: every sample's
+    augmentation is seeded by its place in the stream, so the number of loader processes changes
+    the speed of a run, not its weights (tests/engine/test_engine.py checks this)."""
     from radocc.engine.run import _tuples_to_lists
     from radocc.models import ModelConfig
     from radocc.models.config import _build
@@ -102,9 +104,10 @@ def same_config(cached_json: str | None, cfg) -> bool:
     if not cached_json:
         return False
     try:
-        return _build(ModelConfig, _tuples_to_lists(json.loads(cached_json)), "cached run") == cfg
+        cached = _build(ModelConfig, _tuples_to_lists(json.loads(cached_json)), "cached run")
     except ValueError:  # a field that no longer exists
         return False
+    return dataclasses.replace(cached, train=dataclasses.replace(cached.train, workers=cfg.train.workers)) == cfg
 
 
 def teacher_stamp(teacher: Path) -> str:
