@@ -101,6 +101,18 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
     assert p2["loss_rdc"]["push_driveable_surface"] == pytest.approx(p1["loss_rdc"]["push_driveable_surface"], rel=1e-6)
     with pytest.raises(ValueError, match="through"):
         loss_balance(str(d_ckpt), str(t_ckpt), index, max_samples=1, through="weights")
+    # --set ray_balance=1, typed by the CLI's parser, reweights RDC and the KL ray by ray and leaves SAD
+    from radocc.commands.diagnose import _train_overrides
+
+    over = _train_overrides(["ray_balance=1", "kl_reduction=bin"])
+    assert over == {"ray_balance": 1.0, "kl_reduction": "bin"} and isinstance(over["ray_balance"], float)
+    with pytest.raises(ValueError, match="KEY a \\[train\\] field"):
+        _train_overrides(["ray_balanse=1"])
+    flat = loss_balance(str(d_ckpt), str(t_ckpt), index, {"kl_reduction": "bin"}, max_samples=1)
+    rb = loss_balance(str(d_ckpt), str(t_ckpt), index, over, max_samples=1)
+    assert rb["loss_sad"]["grad_ratio"] == pytest.approx(flat["loss_sad"]["grad_ratio"], rel=1e-6)
+    assert rb["loss_rdc"]["loss"] != pytest.approx(flat["loss_rdc"]["loss"], rel=1e-3)
+    assert rb["loss_kl"]["loss"] != pytest.approx(flat["loss_kl"]["loss"], rel=1e-3)
     # radocc diagnose --reach: shares of the class's voxels, both from the same voxels
     from radocc.engine.diagnose import class_reach
 

@@ -30,7 +30,8 @@ def ray_class_weights(semantics_teacher: Tensor, escaped_teacher: Tensor, power:
     """Per-ray weights that balance the rays by the class the teacher renders on them.
 
     Each ray is put in a group: the argmax of the teacher's rendered semantics, or one more group
-    for rays whose escaped mass is above 0.5 (the teacher sees nothing there). A ray in a group of
+    for rays whose escaped mass is above 0.5 (the teacher sees nothing there; a ray that misses the
+    grid, with no samples, has escaped mass 1 and counts in that group too). A ray in a group of
     n_g rays gets n_g ** -power, and the weights are scaled to mean 1 over the rays: ``power=0`` is
     the plain mean (every weight 1), ``power=1`` gives every group present the same total weight.
     Not in the paper (an option outside it, off by default): with the plain mean the many rays
