@@ -13,7 +13,7 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
-# The main job: the paper's experiment on the embedded synthetic world (17-26 minutes on 2 cores, measured).
+# The main job: the paper's experiment on the embedded synthetic world (17-18 minutes on 2 cores on a fresh clone, measured; more on slow days).
 demo: $(VENV)/.installed
 	$(VENV)/bin/radocc demo --out outputs/demo
 

@@ -116,20 +116,25 @@ def test_init_must_name_a_variant_without_its_own_init(tmp_path):
         load_variants(bad)
 
 
+def _one_epoch_args(world, tmp_path, train_extra=""):
+    """`radocc ablate` arguments for one variant, base_e1: a baseline trained for one pass over the split."""
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text((VARIANTS.parent / "tiny.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
+                   .replace("num_rays = 4096", "num_rays = 256" + train_extra))
+    variants = tmp_path / "v.toml"
+    variants.write_text('[variants.base_e1]\nstage = "baseline"\ntrain = { epochs = 1 }\n')
+    return argparse.Namespace(variants="base_e1", seeds="0", world=str(world), eval_index=None, split="val",
+                              teacher=None, out=str(tmp_path / "abl"), config=str(cfg), steps=1, threads=2, table=None,
+                              variants_file=str(variants), quiet=True, cached_only=False)
+
+
 @pytest.mark.slow
 def test_epoch_variant_is_done_only_at_its_resolved_length(world, tmp_path, capsys):
     import torch
 
     n_train = len(json.loads((world / "index.json").read_text())["splits"]["train"])
     assert n_train > 1  # so the resolved length differs from --steps 1
-    cfg = tmp_path / "cfg.toml"
-    cfg.write_text((VARIANTS.parent / "tiny.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
-                   .replace("num_rays = 4096", "num_rays = 256"))
-    variants = tmp_path / "v.toml"
-    variants.write_text('[variants.base_e1]\nstage = "baseline"\ntrain = { epochs = 1 }\n')
-    args = argparse.Namespace(variants="base_e1", seeds="0", world=str(world), eval_index=None, split="val",
-                              teacher=None, out=str(tmp_path / "abl"), config=str(cfg), steps=1, threads=2, table=None,
-                              variants_file=str(variants), quiet=True, cached_only=False)
+    args = _one_epoch_args(world, tmp_path)
     assert run(args) == 0
     assert f"base_e1 seed 0: training (baseline, {n_train} steps)" in capsys.readouterr().out
     ckpt = tmp_path / "abl" / "runs" / "base_e1-s0" / "last.ckpt"
@@ -155,14 +160,7 @@ def test_epoch_variant_that_skips_bad_samples_is_cached_at_the_length_it_trained
     shortened = tmp_path / "w"
     shortened.mkdir()
     (shortened / "index.json").write_text(json.dumps(idx))
-    cfg = tmp_path / "cfg.toml"
-    cfg.write_text((VARIANTS.parent / "tiny.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
-                   .replace("num_rays = 4096", "num_rays = 256 \nskip_bad_samples = true"))  # the shared teacher too
-    variants = tmp_path / "v.toml"
-    variants.write_text('[variants.base_e1]\nstage = "baseline"\ntrain = { epochs = 1 }\n')
-    args = argparse.Namespace(variants="base_e1", seeds="0", world=str(shortened), eval_index=None, split="val",
-                              teacher=None, out=str(tmp_path / "abl"), config=str(cfg), steps=1, threads=2, table=None,
-                              variants_file=str(variants), quiet=True, cached_only=False)
+    args = _one_epoch_args(shortened, tmp_path, "\nskip_bad_samples = true")  # in [train]: the shared teacher skips too
     assert run(args) == 0
     assert f"base_e1 seed 0: training (baseline, up to {n_train} steps, less the bad samples skipped)" in capsys.readouterr().out
     ckpt = tmp_path / "abl" / "runs" / "base_e1-s0" / "last.ckpt"
