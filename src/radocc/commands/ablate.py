@@ -43,7 +43,7 @@ def load_variants(path: str | Path) -> tuple[dict, dict]:
 
 def _done(ckpt: Path, steps: int | None) -> bool:
     """Whether ``ckpt`` finished a run of ``steps`` steps; ``None``: of the length the run itself resolved
-    and recorded in the checkpoint's config (an epoch-based run that skipped bad samples)."""
+    and recorded in the checkpoint's config (an epoch-based run)."""
     import torch
 
     if not ckpt.exists():
@@ -141,13 +141,13 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
     stamp = teacher_stamp(teacher) if variant["stage"] == "distill" else None
     if init_stamp:
         stamp = (stamp or "") + init_stamp
-    if cfg.train.epochs > 0:  # the run's length is resolved from the training split, as train() does
+    if cfg.train.epochs > 0:  # the length to announce: train() resolves the same from the split
         from radocc.engine.run import steps_for_epochs
 
         n_train = len(json.loads((world / "index.json").read_text())["splits"]["train"])
         steps = steps_for_epochs(n_train, cfg.train.epochs, cfg.train.batch_size, 1)
-    # skipping bad samples shortens an epoch-based run by an amount only train() knows: trust its record
-    done_at = None if cfg.train.epochs > 0 and cfg.train.skip_bad_samples else steps
+    # train() resolves an epoch-based run's length (less any bad samples it skips) and records it in the checkpoint
+    done_at = None if cfg.train.epochs > 0 else steps
     if same_config(meta.get("config"), cfg) and _done(ckpt, done_at):
         legacy = "teacher_stamp" not in meta and meta.get("teacher", str(teacher)) == str(teacher)  # cached before stamps
         if meta.get("teacher_stamp") == stamp or legacy:
@@ -159,7 +159,8 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
         print(f"  {name} seed {seed}: the teacher changed since the cached run; retraining")
     if meta.get("config") is not None:
         print(f"  {name} seed {seed}: config changed since the cached run; retraining")
-    length = f"{steps} steps" if done_at is not None else f"up to {steps} steps, less the bad samples skipped"
+    skips = cfg.train.epochs > 0 and cfg.train.skip_bad_samples
+    length = f"up to {steps} steps, less the bad samples skipped" if skips else f"{steps} steps"
     print(f"{prefix}{name} seed {seed}: training ({variant['stage']}, {length})", flush=True)
     t0 = time.perf_counter()
     train(cfg, str(world / "index.json"), variant["stage"], run_dir,
