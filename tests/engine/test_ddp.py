@@ -1,5 +1,7 @@
 """Lightning DDP training on two CPU processes (gloo)."""
+import csv
 import json
+import math
 import os
 import subprocess
 import sys
@@ -19,7 +21,7 @@ SCRIPT = textwrap.dedent("""
     sys.path.insert(0, {tests!r})
     from test_faults import _cfg
     from radocc.engine.run import train
-
+    {patch}
     class Record(L.Callback):
         seen = []
         def on_train_batch_start(self, trainer, module, batch, batch_idx):
@@ -33,20 +35,38 @@ SCRIPT = textwrap.dedent("""
     train(_cfg(), {index!r}, "baseline", {out!r}, devices=2, progress=False, callbacks=[Record()])
 """)
 
+# Rank 1 alone gets a NaN occupancy loss at its third step (global step 2).
+NAN_ON_RANK1 = textwrap.dedent("""
+    import radocc.engine.module as module
+    _real, _calls = module.occupancy_loss, []
+    def _nan_on_rank1(*a, **k):
+        _calls.append(1)
+        loss = _real(*a, **k)
+        return loss * float("nan") if torch.distributed.get_rank() == 1 and len(_calls) == 3 else loss
+    module.occupancy_loss = _nan_on_rank1
+""")
 
-@pytest.mark.slow
-def test_two_process_ddp_training_shards_data_and_keeps_replicas_equal(tmp_path):
+
+def _run_ddp(tmp_path, patch: str = ""):
+    """Trains the fault tests' 6-step baseline on 2 gloo processes; returns (out, rank records, stdout)."""
     world = tmp_path / "world"
     synthesize(world, scenes=3, frames=2, seed=5, progress=False)
     build_index(world, VERSION, out=world / "index.json", progress=False)
     out = tmp_path / "run"
     out.mkdir()
     script = tmp_path / "ddp_train.py"
-    script.write_text(SCRIPT.format(tests=os.path.dirname(__file__), index=str(world / "index.json"), out=str(out)))
+    script.write_text(SCRIPT.format(tests=os.path.dirname(__file__), index=str(world / "index.json"), out=str(out),
+                                    patch=patch))
     env = dict(os.environ, CUDA_VISIBLE_DEVICES="")
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    r0, r1 = (json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1))
+    ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1)]
+    return out, ranks, proc.stdout
+
+
+@pytest.mark.slow
+def test_two_process_ddp_training_shards_data_and_keeps_replicas_equal(tmp_path):
+    out, (r0, r1), _ = _run_ddp(tmp_path)
     assert r0["world"] == r1["world"] == 2 and r0["backend"] == "gloo"
     assert len(r0["seen"]) == len(r1["seen"]) == 6
     # step s: rank 0 takes stream item 2s, rank 1 item 2s + 1; with 4 training samples each pass of
@@ -56,3 +76,17 @@ def test_two_process_ddp_training_shards_data_and_keeps_replicas_equal(tmp_path)
     assert r0["params"] == r1["params"]  # DDP all-reduced the gradients: the replicas stayed identical
     ckpt = torch.load(out / "last.ckpt", weights_only=True)
     assert ckpt["global_step"] == 6
+
+
+@pytest.mark.slow
+def test_a_nan_loss_on_one_rank_is_skipped_by_every_rank(tmp_path):
+    out, (r0, r1), stdout = _run_ddp(tmp_path, NAN_ON_RANK1)
+    # the run finished (a rank-local skip would have left rank 0 waiting in the all-reduce)
+    assert torch.load(out / "last.ckpt", weights_only=True)["global_step"] == 6
+    assert r0["params"] == r1["params"]  # both replicas skipped the same step
+    assert all(math.isfinite(p) for p in r0["params"])
+    assert stdout.count("non-finite loss") == 1  # rank 1 names the term once
+    assert "rank 1, step 2: non-finite loss {'loss_occ': nan}, step skipped on every rank (1 of at most" in stdout
+    rows = list(csv.DictReader(open(next(out.rglob("metrics.csv")))))
+    skipped = [r for r in rows if r.get("train/non_finite_steps")]
+    assert len(skipped) == 1 and float(skipped[0]["train/non_finite_steps"]) == 1.0 and skipped[0]["step"] == "2"

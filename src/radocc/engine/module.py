@@ -125,6 +125,7 @@ class OccupancyModule(L.LightningModule):
         self.register_buffer("class_weight", class_weight if class_weight is not None else torch.ones(cfg.student.num_classes))
         self.use_class_weight = class_weight is not None
         self.bad_steps = 0
+        self._skip_update = False
         if stage == "distill":
             if teacher is None:
                 raise ValueError("stage 'distill' needs a trained teacher (--teacher CKPT)")
@@ -181,21 +182,48 @@ class OccupancyModule(L.LightningModule):
                     f_t = f_t[:, : f_s.shape[1]]  # the teacher's fused features are at least as wide
                 losses["loss_feature_kd"] = t.lambda_feature_kd * feature_kd_loss(f_t, f_s)
         loss = sum(losses.values())
-        if not torch.isfinite(loss):
+        bad_ranks = self._non_finite_ranks(loss)
+        if bad_ranks:
             self.bad_steps += 1
-            bad = {k: float(v) for k, v in losses.items() if not torch.isfinite(v)}
-            for logger in self.loggers:  # written now, whatever the logging interval
+            bad = {k: float(v.detach()) for k, v in losses.items() if not torch.isfinite(v)}
+            for logger in self.loggers:  # written now, whatever the logging interval (rank 0's loggers only)
                 logger.log_metrics({"train/non_finite_steps": float(self.bad_steps)}, step=self.global_step)
-            print(f"step {self.global_step}: non-finite loss {bad}, step skipped "
-                  f"({self.bad_steps} of at most {t.max_bad_steps})", flush=True)
+            ddp = self._trainer is not None and self.trainer.world_size > 1
+            where, every = (f"rank {self.global_rank}, ", " on every rank") if ddp else ("", "")
+            if bad:  # each rank that had one names its terms; all ranks skip the step together
+                print(f"{where}step {self.global_step}: non-finite loss {bad}, step skipped{every} "
+                      f"({self.bad_steps} of at most {t.max_bad_steps})", flush=True)
             if self.bad_steps >= t.max_bad_steps:
-                raise RuntimeError(f"stopping: {self.bad_steps} steps had a non-finite loss (last at step {self.global_step}: "
-                                   f"{bad}); lower the learning rate or check the inputs; the last checkpoint is intact")
-            return None  # Lightning skips backward and the optimizer step
+                raise RuntimeError(f"stopping: {self.bad_steps} steps had a non-finite loss (last at step {self.global_step}, "
+                                   f"on rank(s) {bad_ranks}: {bad}); lower the learning rate or check the inputs; "
+                                   f"the last checkpoint is intact")
+            # Lightning refuses a None step under DDP, so every rank backpropagates an exact zero that
+            # reaches every parameter (the gradient all-reduce completes), and optimizer_step skips the update.
+            self._skip_update = True
+            return sum(p.sum() for p in self.model.parameters() if p.requires_grad) * 0.0
         for k, v in losses.items():
             self.log(f"train/{k}", v.detach(), prog_bar=k == "loss_occ", batch_size=b_size(batch))
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=b_size(batch))
         return loss
+
+    def optimizer_step(self, epoch, batch_idx, optimizer, optimizer_closure=None) -> None:
+        """Runs the step's closure (training_step, then backward) first, then the update, which a step
+        with a non-finite loss on any rank skips on every rank: no weight and no AdamW state changes
+        (Lightning's documented way to run the closure without an optimizer step). The update is the
+        default one (gradient clipping included), so a finite run computes exactly as before."""
+        self._skip_update = False
+        optimizer_closure()
+        if not self._skip_update:
+            optimizer.step()
+
+    def _non_finite_ranks(self, loss: Tensor) -> list[int]:
+        """The ranks whose loss is not finite, agreed on by every rank (one all-gather under DDP), so
+        that all ranks skip the same step: a rank that skipped alone would leave the others waiting
+        in the gradient all-reduce. [] when every loss is finite."""
+        flag = (~torch.isfinite(loss.detach())).reshape(1).to(torch.int32)
+        if self._trainer is not None and self.trainer.world_size > 1:
+            flag = self.all_gather(flag)
+        return [r for r, f in enumerate(flag.reshape(-1).tolist()) if f]
 
     def configure_optimizers(self):
         t = self.cfg.train
