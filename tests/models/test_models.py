@@ -133,8 +133,11 @@ def test_configs_refuse_unknown_and_mistyped_fields(tmp_path):
 
 
 @pytest.mark.parametrize("lift_upsample", [1, 2])
-def test_onnx_export_equals_pytorch(tmp_path, lift_upsample):
+def test_onnx_and_pt2_exports_equal_pytorch_without_deprecation_warnings(tmp_path, lift_upsample):
+    import warnings
+
     import numpy as np
+    import onnx
     import onnxruntime as ort
 
     from radocc.models.export import export_student
@@ -143,16 +146,22 @@ def test_onnx_export_equals_pytorch(tmp_path, lift_upsample):
     torch.manual_seed(0)
     st = CameraStudent(cfg).eval()
     K, T = nuscenes_rig(64, 96)
-    path = export_student(st, K, T, tmp_path / "student.onnx")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # the legacy exporters warn; torch.export does not
+        warnings.simplefilter("error", FutureWarning)
+        path = export_student(st, K, T, tmp_path / "student.onnx")
+        pt2 = export_student(st, K, T, tmp_path / "student.pt2", fmt="pt2")
     x = torch.randn(1, 6, 3, 64, 96)
     with torch.no_grad():
         ref = st(x, K[None], T[None], torch.eye(3).expand(1, 6, 3, 3), torch.eye(4)[None])["logits"].numpy()
+        out_pt2 = torch.export.load(str(pt2)).module()(x).numpy()
     out = ort.InferenceSession(str(path)).run(None, {"images": x.numpy()})[0]
     assert np.abs(out - ref).max() < 1e-4
+    assert np.abs(out_pt2 - ref).max() < 1e-5
     # the exported graph has no LiDAR or teacher input
-    import onnx
-
     assert [i.name for i in onnx.load(str(path)).graph.input] == ["images"]
+    with pytest.raises(ValueError, match="format must be 'onnx' or 'pt2'"):
+        export_student(st, K, T, tmp_path / "x", fmt="torchscript")
 
 
 def test_lift_upsample_casts_more_frustum_rays_and_keeps_the_volume():

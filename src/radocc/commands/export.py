@@ -1,4 +1,4 @@
-"""``radocc export``: the camera-only student as ONNX (or TorchScript) for deployment."""
+"""``radocc export``: the camera-only student as ONNX (or a torch.export ``.pt2`` program) for deployment."""
 from __future__ import annotations
 
 import argparse
@@ -19,7 +19,7 @@ def run(args: argparse.Namespace) -> int:
         load_weights(student, args.ckpt, "student")
     h, w = cfg.student.image_size
     K, T = nuscenes_rig(h, w)
-    fmt = "torchscript" if args.torchscript else "onnx"
+    fmt = "pt2" if args.pt2 else "onnx"
     out = export_student(student, K, T, args.out, fmt)
     print(f"wrote {out} ({fmt}; cameras: the nuScenes-like rig at {h}x{w})")
     return 0
@@ -31,6 +31,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ckpt", default=None, help="student weights (state dict, loaded with weights_only)")
     p.add_argument("--out", required=True)
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--onnx", action="store_true", help="ONNX (default)")
-    g.add_argument("--torchscript", action="store_true")
+    g.add_argument("--onnx", action="store_true", help="ONNX through torch.export (default)")
+    g.add_argument("--pt2", action="store_true", help="the torch.export program (.pt2; torch.export.load(path).module())")
     p.set_defaults(func=run)

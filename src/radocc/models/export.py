@@ -1,7 +1,11 @@
 """Export the camera-only student for deployment: cameras fixed at export time, images in, logits out.
 
-No LiDAR and no teacher code is on this path. ONNX (checked with ONNX Runtime) where ``onnx`` and
-``onnxruntime`` import; TorchScript otherwise.
+No LiDAR and no teacher code is on this path. Both formats come from ``torch.export``, the exporter
+PyTorch recommends since 2.9: ONNX through ``torch.onnx.export(..., dynamo=True)`` (opset 20, checked
+with ONNX Runtime; it needs ``onnxscript``, pinned in pyproject.toml), or the ExportedProgram itself
+as a ``.pt2`` file (``torch.export.save``; load it with ``torch.export.load(path).module()``). The
+legacy TorchScript exporters (``torch.onnx.export(dynamo=False)``, ``torch.jit.trace``) are
+deprecated and no longer used: every op of the deployed student exports through ``torch.export``.
 """
 from __future__ import annotations
 
@@ -63,17 +67,23 @@ class DeployedStudent(nn.Module):
 
 
 def export_student(student: CameraStudent, K: Tensor, cam2ego: Tensor, out: str | Path, fmt: str = "onnx") -> Path:
-    """Write the deployed student as ONNX (opset 17) or TorchScript; returns the path."""
+    """Write the deployed student as ONNX (``fmt="onnx"``) or a ``torch.export`` program (``"pt2"``).
+
+    Args:
+        student: the camera-only student (no history frames); K (N, 3, 3), cam2ego (N, 4, 4): the rig.
+        out: the file to write. Returns its path.
+    """
+    if fmt not in ("onnx", "pt2"):
+        raise ValueError(f"format must be 'onnx' or 'pt2', got {fmt!r}")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     model = DeployedStudent(student, K, cam2ego).eval()
     h, w = student.image_size
     example = torch.randn(1, K.shape[0], 3, h, w)
-    if fmt == "onnx":
-        torch.onnx.export(model, (example,), str(out), input_names=["images"], output_names=["logits"], opset_version=17,
-                          dynamo=False)
-    elif fmt == "torchscript":
-        torch.jit.trace(model, (example,)).save(str(out))
-    else:
-        raise ValueError(f"format must be 'onnx' or 'torchscript', got {fmt!r}")
+    with torch.no_grad():
+        if fmt == "onnx":
+            torch.onnx.export(model, (example,), str(out), input_names=["images"], output_names=["logits"], dynamo=True,
+                              verbose=False)
+        else:
+            torch.export.save(torch.export.export(model, (example,)), str(out))
     return out
