@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 
 from radocc.ops.depth import depth_bin_index, depth_map_from_points, project_points
@@ -61,3 +62,21 @@ def test_depth_bins_follow_bevdet():
     d = torch.tensor([0.0, 0.99, 1.0, 1.49, 1.5, 44.49, 44.5, 60.0])
     k = depth_bin_index(d, 1.0, 45.0, 0.5)
     assert k.tolist() == [-1, -1, 0, 0, 1, 86, 87, -1]
+
+
+def test_pixel_maps_keep_the_nearest_point_and_its_label():
+    from radocc.ops.depth import pixel_maps_from_points
+
+    K, cam2ego, img_aug, bda = _cameras(n=1)
+    H, W = 8, 22
+    depths = torch.tensor([12.0, 5.0, 9.0], dtype=torch.float64)
+    pts = frustum_points(K[None], cam2ego[None], img_aug[None], bda[None], (H, W), (H, W), depths)[0, 0]  # (D, H, W, 3)
+    cloud = torch.stack([pts[0, 3, 7], pts[1, 3, 7], pts[2, 3, 7], pts[2, 0, 0]])
+    labels = torch.tensor([4, 11, 9, 15])
+    d, c = pixel_maps_from_points(cloud, labels, K, cam2ego, img_aug, bda, (H, W))
+    assert d.shape == c.shape == (1, H, W)
+    assert d[0, 3, 7].item() == pytest.approx(5.0) and c[0, 3, 7].item() == 11  # the nearest point's label
+    assert d[0, 0, 0].item() == pytest.approx(9.0) and c[0, 0, 0].item() == 15
+    assert int((d > 0).sum()) == 2 and int((c > 0).sum()) == 2
+    # the depth map at full resolution is the same function
+    torch.testing.assert_close(d, depth_map_from_points(cloud, K, cam2ego, img_aug, bda, (H, W), (H, W)))

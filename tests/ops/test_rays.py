@@ -111,3 +111,22 @@ def test_camera_to_ego_is_a_rotation():
     r = m[:3, :3]
     assert torch.allclose(r @ r.T, torch.eye(3), atol=1e-6)
     assert torch.isclose(torch.linalg.det(r), torch.tensor(1.0))
+
+
+def test_depth_scale_turns_distance_along_the_ray_into_camera_z_depth():
+    from radocc.ops import ray_depth_scale
+
+    K, cam2ego = nuscenes_rig(64, 176)
+    K, cam2ego = K[None].double(), cam2ego[None].double()
+    bda = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))[None]  # a BEV flip of x
+    aug = _img_aug(1.05, 4.0, True, (3.0, 2.0), 176)[None, None].expand(1, 6, 3, 3).double()
+    b, v, pix = sample_pixels(64, 1, 6, 64, 176, generator=torch.Generator().manual_seed(1))
+    rays = rays_from_pixels(b, v, pix, K, cam2ego, aug, bda)
+    scale = ray_depth_scale(rays, cam2ego, bda)
+    t = 7.0
+    p = rays.origins + t * rays.directions  # a point 7 m along each ray, in the BEV-augmented ego frame
+    p_ego = p @ torch.linalg.inv(bda[0, :3, :3]).T  # undo the flip
+    for i in range(len(rays)):
+        _, z = _project(p_ego[i : i + 1], K[0, v[i]], cam2ego[0, v[i]])
+        assert (t / scale[i]).item() == pytest.approx(z.item(), rel=1e-6)  # z-depth = distance / scale (float32 rig)
+    assert bool((scale >= 1.0).all())

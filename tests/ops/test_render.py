@@ -323,3 +323,34 @@ def test_real_occ3d_labels_rays_hit_the_ground_where_geometry_says(occ3d_sample)
     through_top = (end[:, 2] >= z_top - 1e-3) & hit & ground
     assert through_top.sum() > 0.5 * len(o), "most downward rays should land on the ground"
     assert ((out.depth - plane)[through_top]).abs().max() < 0.01
+
+
+def test_fixed_sampler_is_the_authors_n_samples_at_z_depth_steps():
+    from radocc.ops import authors_num_samples, authors_step, sample_fixed
+
+    occ3d = VoxelGrid.occ3d()
+    assert authors_num_samples(occ3d) == 287 and authors_step(occ3d) == pytest.approx(0.2)
+    mini = VoxelGrid((-20.0, -20.0, -1.0), (20.0, 20.0, 5.4), (0.4, 0.4, 0.8))
+    # N = int(norm([51, 51, 5]) / 0.5) + 1; voxel = cbrt of the mean voxel volume (0.128 m^3)
+    assert authors_num_samples(mini) == int(math.sqrt(51**2 + 51**2 + 5**2) / 0.5) + 1 == 145
+    assert authors_step(mini) == pytest.approx(0.5 * 0.128 ** (1 / 3))
+    grid = VoxelGrid((-2.0, -2.0, -1.0), (2.0, 2.0, 1.0), (0.4, 0.4, 0.4))
+    rays = _rays([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], [[1.0, 0.0, 0.0], [0.0, 1.0, 1.0]])
+    scale = torch.tensor([1.0, math.sqrt(2.0)])
+    s = sample_fixed(rays, grid, 0.3, 12, scale)
+    assert s.num_samples == 24 and s.ray_counts.tolist() == [12, 12] and s.ray_offsets.tolist() == [0, 12]
+    k = torch.arange(12, dtype=torch.float32)
+    assert torch.allclose(s.t_points[:12], 0.3 * k) and torch.allclose(s.t_points[12:], 0.3 * math.sqrt(2.0) * k)
+    assert torch.allclose(s.t_ends - s.t_starts, torch.full((24,), 0.3))  # the authors' interval, every sample
+    # ray 0 is inside up to x = 1.8 (samples 0..6), ray 1 up to z = 0.9 (its z-depth steps are 0.3 in y and z: 0..3)
+    inside = s.coef.abs().sum(1) > 0
+    assert inside[:12].tolist() == [True] * 7 + [False] * 5
+    assert inside[12:].tolist() == [True] * 4 + [False] * 8
+    # constant density sigma (no sample of ray 0 is within half a voxel of a face): w_k = T_k (1 - e^{-0.3 sigma}),
+    # zero outside, every bin present
+    density = torch.full((1, *grid.shape), 2.0)
+    out = render_samples(density, None, s)
+    a = 1 - math.exp(-0.6)
+    expect = [(1 - a) ** i * a for i in range(7)] + [0.0] * 5
+    assert torch.allclose(out.weights[:12], torch.tensor(expect), atol=1e-6)
+    assert out.escaped[0].item() == pytest.approx((1 - a) ** 7, rel=1e-5)

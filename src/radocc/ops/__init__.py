@@ -6,6 +6,7 @@ from radocc.ops.rays import (
     generate_rays,
     pixel_to_ray,
     ray_aabb_intersect,
+    ray_depth_scale,
     rays_from_pixels,
     sample_pixels,
 )
@@ -18,11 +19,19 @@ from radocc.ops.render import (
     render_volume,
     render_weight_from_density,
 )
-from radocc.ops.samplers import RaySamples, sample_uniform, traverse_voxels
+from radocc.ops.samplers import (
+    RaySamples,
+    authors_num_samples,
+    authors_step,
+    sample_fixed,
+    sample_uniform,
+    traverse_voxels,
+)
 
 __all__ = [
     "VoxelGrid", "Rays", "generate_rays", "pixel_to_ray", "ray_aabb_intersect", "rays_from_pixels",
-    "sample_pixels", "RaySamples", "sample_uniform", "traverse_voxels", "RenderOutput",
+    "sample_pixels", "RaySamples", "sample_uniform", "sample_fixed", "authors_num_samples", "authors_step",
+    "traverse_voxels", "ray_depth_scale", "RenderOutput",
     "VolumeRenderer", "make_samples", "packed_to_padded", "render_samples", "render_volume",
     "render_weight_from_density", "density_from_labels", "density_from_logits",
     "semantics_from_logits",

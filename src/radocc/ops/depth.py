@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["project_points", "depth_map_from_points", "depth_bin_index"]
+__all__ = ["project_points", "depth_map_from_points", "pixel_maps_from_points", "depth_bin_index"]
 
 
 def project_points(points: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor | None = None
@@ -38,6 +38,23 @@ def project_points(points: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, 
     return uv, z
 
 
+def _patch_index(uv: Tensor, z: Tensor, image_hw: tuple[int, int], feat_hw: tuple[int, int], min_depth: float
+                 ) -> tuple[Tensor, Tensor]:
+    """(N, P) flat index view * h * w + row * w + col of each projected point's patch, and whether it counts."""
+    H, W = image_hw
+    h, w = feat_hw
+    col = torch.floor(uv[..., 0] * (w / W)).long()
+    row = torch.floor(uv[..., 1] * (h / H)).long()
+    ok = (z > min_depth) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
+    view = torch.arange(uv.shape[0], device=uv.device)[:, None].expand_as(col)
+    return view * h * w + row.clamp(0, h - 1) * w + col.clamp(0, w - 1), ok
+
+
+def _nearest_depth(flat: Tensor, ok: Tensor, z: Tensor, size: int) -> Tensor:
+    out = torch.full((size,), float("inf"), dtype=z.dtype, device=z.device)
+    return out.scatter_reduce(0, flat[ok], z[ok], reduce="amin", include_self=True)
+
+
 def depth_map_from_points(points: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor | None,
                           image_hw: tuple[int, int], feat_hw: tuple[int, int], min_depth: float = 1e-3) -> Tensor:
     """Per feature pixel, the depth of the nearest point that projects into its patch of the image.
@@ -45,24 +62,41 @@ def depth_map_from_points(points: Tensor, K: Tensor, cam2ego: Tensor, img_aug: T
     Args:
         points, K, cam2ego, img_aug, bda: as in :func:`project_points`.
         image_hw: (H, W) of the augmented image; feat_hw: (h, w) of the feature map (a feature pixel
-            covers an (H / h) x (W / w) patch).
+            covers an (H / h) x (W / w) patch; ``feat_hw = image_hw`` gives one value per pixel).
         min_depth: points nearer than this (or behind the camera) are dropped.
     Returns:
         (N, h, w) depth in metres, 0 where no point falls.
     """
-    H, W = image_hw
     h, w = feat_hw
     uv, z = project_points(points, K, cam2ego, img_aug, bda)
-    n = K.shape[0]
-    col = torch.floor(uv[..., 0] * (w / W)).long()
-    row = torch.floor(uv[..., 1] * (h / H)).long()
-    ok = (z > min_depth) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
-    view = torch.arange(n, device=points.device)[:, None].expand_as(col)
-    flat = (view * h * w + row.clamp(0, h - 1) * w + col.clamp(0, w - 1))[ok]
-    out = torch.full((n * h * w,), float("inf"), dtype=z.dtype, device=z.device)
-    out = out.scatter_reduce(0, flat, z[ok], reduce="amin", include_self=True)
-    out = torch.where(torch.isinf(out), torch.zeros_like(out), out)
-    return out.view(n, h, w)
+    flat, ok = _patch_index(uv, z, image_hw, feat_hw, min_depth)
+    out = _nearest_depth(flat, ok, z, K.shape[0] * h * w)
+    return torch.where(torch.isinf(out), torch.zeros_like(out), out).view(K.shape[0], h, w)
+
+
+def pixel_maps_from_points(points: Tensor, labels: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor,
+                           bda: Tensor | None, image_hw: tuple[int, int], min_depth: float = 1e-3
+                           ) -> tuple[Tensor, Tensor]:
+    """Per image pixel, the z-depth and the label of the nearest point that projects into it.
+
+    Args:
+        points: (P, 3) and labels: (P,) int; the rest as in :func:`depth_map_from_points`.
+    Returns:
+        depth: (N, H, W) metres, 0 where no point falls; label: (N, H, W) int64, the nearest point's
+        label (the largest among points at exactly that depth), 0 where no point falls.
+    """
+    if labels.shape != points.shape[:1]:
+        raise ValueError(f"labels must be (P,) = ({points.shape[0]},), got {tuple(labels.shape)}")
+    H, W = image_hw
+    uv, z = project_points(points, K, cam2ego, img_aug, bda)
+    flat, ok = _patch_index(uv, z, image_hw, image_hw, min_depth)
+    size = K.shape[0] * H * W
+    nearest = _nearest_depth(flat, ok, z, size)
+    win = ok & (z == nearest[flat])
+    lab = torch.zeros(size, dtype=torch.long, device=z.device)
+    lab = lab.scatter_reduce(0, flat[win], labels.long().expand_as(z)[win], reduce="amax", include_self=True)
+    depth = torch.where(torch.isinf(nearest), torch.zeros_like(nearest), nearest)
+    return depth.view(K.shape[0], H, W), lab.view(K.shape[0], H, W)
 
 
 def depth_bin_index(depth: Tensor, depth_min: float, depth_max: float, depth_step: float) -> Tensor:

@@ -222,6 +222,22 @@ def rays_from_pixels(
     return Rays(o, d, batch, view, pixels)
 
 
+def ray_depth_scale(rays: Rays, cam2ego: Tensor, bda: Tensor | None = None) -> Tensor:
+    """(R,) metres along each unit ray per metre of camera z-depth: 1 / cos(angle to the optical axis).
+
+    Args:
+        rays: rays with ``batch`` and ``view`` set (as :func:`rays_from_pixels` makes them).
+        cam2ego: (B, N, 4, 4); bda: (B, 4, 4) or None. The optical axis is the camera's z axis in the
+            (BEV-augmented) ego frame; ``img_aug`` acts on pixels and does not move it.
+    """
+    if (rays.view < 0).any():
+        raise ValueError("ray_depth_scale needs rays with their camera (view >= 0)")
+    axis = cam2ego[rays.batch, rays.view, :3, 2]
+    if bda is not None:
+        axis = (bda[rays.batch, :3, :3] @ axis.unsqueeze(-1)).squeeze(-1)
+    return 1.0 / (rays.directions * axis).sum(-1).clamp(min=1e-6)
+
+
 def ray_aabb_intersect(
     origins: Tensor, directions: Tensor, grid: VoxelGrid, near: float = 0.0, far: float | Tensor = float("inf")
 ) -> tuple[Tensor, Tensor, Tensor]:

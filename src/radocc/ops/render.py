@@ -26,7 +26,15 @@ from torch import Tensor, nn
 
 from radocc.ops.grid import VoxelGrid
 from radocc.ops.rays import Rays
-from radocc.ops.samplers import SAMPLERS, RaySamples, sample_uniform, traverse_voxels
+from radocc.ops.samplers import (
+    SAMPLERS,
+    RaySamples,
+    authors_num_samples,
+    authors_step,
+    sample_fixed,
+    sample_uniform,
+    traverse_voxels,
+)
 
 __all__ = [
     "RenderOutput",
@@ -303,12 +311,22 @@ def make_samples(
     near: float = 0.0,
     far: float = math.inf,
     interpolation: str = "trilinear",
+    depth_scale: Tensor | None = None,
+    fixed_stepsize: float = 0.5,
 ) -> RaySamples:
-    """The samples of either sampler behind one call (see :mod:`radocc.ops.samplers`)."""
+    """The samples of any sampler behind one call (see :mod:`radocc.ops.samplers`).
+
+    ``"fixed"`` (the authors' code) ignores ``step_size``, ``near`` and ``far``: its spacing and count
+    come from the grid and ``fixed_stepsize`` (voxel units; the authors pass their depth-bin step, 0.5;
+    :func:`~radocc.ops.samplers.authors_step`, :func:`~radocc.ops.samplers.authors_num_samples`), and
+    ``depth_scale`` (R,) turns them into z-depth steps (see :func:`~radocc.ops.samplers.sample_fixed`)."""
     if sampler == "voxel":
         return traverse_voxels(rays, grid, near=near, far=far)
     if sampler == "uniform":
         return sample_uniform(rays, grid, step_size, near=near, far=far, interpolation=interpolation)
+    if sampler == "fixed":
+        return sample_fixed(rays, grid, authors_step(grid, fixed_stepsize), authors_num_samples(grid, fixed_stepsize),
+                            depth_scale)
     raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
 
 

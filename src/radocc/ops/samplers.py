@@ -8,6 +8,9 @@ run without gradient, and the teacher and the student can share them.
 - :func:`traverse_voxels` is exact: one sample per voxel a ray crosses, the interval being the
   ray's chord through that voxel. Lookup ``"voxel"``: the row is the voxel, K = 1. With
   piecewise-constant density the rendering integral over these intervals is exact.
+- :func:`sample_fixed` is the authors' public code (``NeRFDecoderHead.sample_ray``): the same N
+  point samples on every ray, ``t_k = k * step`` in z-depth for k = 0..N-1, those outside the box kept
+  with zero density, and the optical-depth interval ``step`` for every sample.
 - :func:`sample_uniform` is the paper's Alg. 1: a sample at the midpoint of every ``step_size``
   metres inside the grid box. Trilinear lookup between voxel centres, zero outside the grid (as
   ``grid_sample(align_corners=False, padding_mode="zeros")``), through the dual grid: the row is
@@ -30,9 +33,10 @@ from torch import Tensor
 from radocc.ops.grid import VoxelGrid
 from radocc.ops.rays import Rays, ray_aabb_intersect
 
-__all__ = ["RaySamples", "sample_uniform", "traverse_voxels", "SAMPLERS", "dual_shape"]
+__all__ = ["RaySamples", "sample_uniform", "sample_fixed", "traverse_voxels", "SAMPLERS", "dual_shape",
+           "authors_num_samples", "authors_step"]
 
-SAMPLERS = ("voxel", "uniform")
+SAMPLERS = ("voxel", "uniform", "fixed")
 
 
 def dual_shape(grid: VoxelGrid) -> tuple[int, int, int]:
@@ -161,6 +165,69 @@ def sample_uniform(
         index = grid.flat_index(vi) + batch * grid.num_voxels
         coef, lookup = inside.to(points.dtype)[:, None], "voxel"
     return RaySamples(ray_indices, t_starts, t_ends, t_points, index, coef, lookup, offsets, counts, False)
+
+
+def authors_step(grid: VoxelGrid, stepsize: float = 0.5) -> float:
+    """The authors' sample spacing in metres of z-depth: ``stepsize`` (voxel units; their config's
+    depth-bin step, 0.5) times their voxel size, the cube root of the mean voxel volume (0.4 m on
+    Occ3D, so 0.2 m)."""
+    x, y, z = grid.shape
+    vol = math.prod(u - l for u, l in zip(grid.upper, grid.lower)) / (x * y * z)
+    return stepsize * vol ** (1.0 / 3.0)
+
+
+def authors_num_samples(grid: VoxelGrid, stepsize: float = 0.5) -> int:
+    """The authors' samples per ray: ``int(norm([X//2 + 1, Y//2 + 1, Z//2 + 1]) / stepsize) + 1``
+    (287 on Occ3D's 200 x 200 x 16 at 0.5)."""
+    x, y, z = grid.shape
+    return int(math.sqrt((x // 2 + 1) ** 2 + (y // 2 + 1) ** 2 + (z // 2 + 1) ** 2) / stepsize) + 1
+
+
+@torch.no_grad()
+def sample_fixed(
+    rays: Rays,
+    grid: VoxelGrid,
+    step_size: float,
+    num_samples: int,
+    depth_scale: Tensor | None = None,
+) -> RaySamples:
+    """The authors' samples: every ray gets the same ``num_samples`` point samples.
+
+    Sample k of ray r sits at ``t = k * step_size * depth_scale[r]`` metres along the unit ray, i.e.
+    at z-depth ``k * step_size`` when ``depth_scale`` is 1 / cos(angle to the optical axis) (the
+    authors march the unnormalised camera direction). Samples outside the grid box are kept with
+    coefficient 0 (zero density and semantics, so weight 0), as the authors keep those bins; inside,
+    density and semantics are trilinear between voxel centres (dual lookup, as :func:`sample_uniform`;
+    the authors' ``align_corners=True`` half-voxel shift is not repeated, DESIGN.md). Every sample's
+    interval is ``[t, t + step_size)``: its length is the authors' optical-depth interval (their
+    ``alpha = 1 - exp(-sigma * step)`` whatever the ray's angle), not the spacing along the ray.
+
+    Args:
+        rays: R rays; grid: the voxel grid; step_size: metres of z-depth between samples (see
+            :func:`authors_step`); num_samples: N (see :func:`authors_num_samples`).
+        depth_scale: (R,) metres along the ray per metre of z-depth, or None (1: steps along the ray).
+    Returns:
+        RaySamples with exactly N samples per ray (``ray_counts`` all N), ``exact=False``, dual lookup.
+    """
+    if step_size <= 0 or num_samples <= 0:
+        raise ValueError(f"step_size and num_samples must be positive, got {step_size} and {num_samples}")
+    r, dev, dt = len(rays), rays.origins.device, rays.origins.dtype
+    scale = torch.ones(r, device=dev, dtype=dt) if depth_scale is None else depth_scale.to(dt)
+    if scale.shape != (r,):
+        raise ValueError(f"depth_scale must be (R,) = ({r},), got {tuple(scale.shape)}")
+    k = torch.arange(num_samples, device=dev, dtype=dt)
+    t = (k[None, :] * step_size * scale[:, None]).reshape(-1)  # (R * N,)
+    ray_indices = torch.arange(r, device=dev).repeat_interleave(num_samples)
+    points = torch.index_select(rays.origins, 0, ray_indices) + t[:, None] * torch.index_select(rays.directions, 0, ray_indices)
+    lo, hi = grid.lower_tensor(dev, dt), grid.upper_tensor(dev, dt)
+    inside = ((points >= lo) & (points <= hi)).all(dim=1)
+    flat, coef = _dual_lookup(points, grid)
+    qx, qy, qz = dual_shape(grid)
+    index = flat + torch.index_select(rays.batch, 0, ray_indices) * (qx * qy * qz)
+    coef = coef * inside[:, None].to(coef.dtype)
+    counts = torch.full((r,), num_samples, device=dev, dtype=torch.long)
+    offsets = torch.arange(r, device=dev) * num_samples
+    return RaySamples(ray_indices, t, t + step_size, t, index, coef, "dual", offsets, counts, False)
 
 
 @torch.no_grad()
