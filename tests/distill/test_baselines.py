@@ -46,3 +46,24 @@ def test_silog_is_scale_invariant_in_the_stated_way():
     assert silog_loss(dt, dt).item() < 1e-5
     valid = torch.zeros(100, dtype=torch.bool)
     assert silog_loss(dt, dt * 3, valid).item() == 0.0
+
+
+@pytest.mark.parametrize("T", [1.0, 10.0])
+def test_prob_kd_along_x_is_the_authors_occupancy_logit_kd(T):
+    # The authors' code: mmdet's KnowledgeDistillationKLDivLoss on (B, X, Y, Z, C) logits, whose softmax
+    # runs over dim 1 (x); KL 'none', .mean(1), times T^2, mean over the rest. Written here in float64.
+    torch.manual_seed(1)
+    t, s = torch.randn(2, 5, 4, 3, 2, dtype=torch.float64), torch.randn(2, 5, 4, 3, 2, dtype=torch.float64)
+    tb, sb = t.permute(0, 2, 3, 4, 1), s.permute(0, 2, 3, 4, 1)  # (B, X, Y, Z, C)
+    target = F.softmax(tb / T, dim=1)
+    kd = F.kl_div(F.log_softmax(sb / T, dim=1), target, reduction="none").mean(1) * T * T
+    got = prob_kd_loss(t, s, T, axis="x", reduction="mean")
+    assert got.item() == pytest.approx(kd.mean().item(), rel=1e-6)
+    # the class-axis form with the same reduction is mmdet's loss applied the intended way
+    kd_c = F.kl_div(F.log_softmax(sb / T, dim=-1), F.softmax(tb / T, dim=-1), reduction="none").mean(-1) * T * T
+    assert prob_kd_loss(t, s, T, axis="class", reduction="mean").item() == pytest.approx(kd_c.mean().item(), rel=1e-6)
+    assert ProbKDLoss(T, "x", "mean")(t, s).item() == got.item()
+    for kwargs, msg in (({"axis": "y"}, "axis must be one of"), ({"reduction": "max"}, "reduction"),
+                        ({"temperature": 0.0}, "temperature must be")):
+        with pytest.raises(ValueError, match=msg):
+            prob_kd_loss(t, s, **kwargs)

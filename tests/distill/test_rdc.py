@@ -49,7 +49,7 @@ def test_gradient_reaches_the_student_only():
     assert ws.grad is not None and ws.grad.abs().sum() > 0 and es.grad.abs().sum() > 0
 
 
-def test_authors_softmax_variant():
+def test_softmax_variant():
     wt, et, ws, es = _pair()
     T = 0.5
     expected = 0.0
@@ -57,7 +57,8 @@ def test_authors_softmax_variant():
         p = torch.softmax(wt[RAY == r] / T, 0)
         q = torch.softmax(ws[RAY == r] / T, 0)
         expected += (p * (p / q).log()).sum().item() / 2
-    got = RDCLoss("authors_softmax", temperature=T)(wt, et, ws, es, RAY)
+    got = RDCLoss("softmax", temperature=T)(wt, et, ws, es, RAY)
+    assert RDCLoss("authors_softmax", temperature=T)(wt, et, ws, es, RAY).item() == got.item()  # the old name reads
     assert got.item() == pytest.approx(expected, rel=1e-5)
     with pytest.raises(ValueError, match="rdc variant"):
         rdc_loss(wt, et, ws, es, RAY, variant="l2")
@@ -96,8 +97,8 @@ def test_bin_reduction_is_the_mean_over_ray_bin_terms():
     got = rdc_loss(wt, et, ws, es, ray, smoothing=0.0, reduction="bin")
     assert got.item() == pytest.approx(per_ray.mean().item(), rel=1e-6)
     # the authors' form: softmax over the N samples, mean over N (mmdet's KD loss, .mean(1))
-    soft = RDCLoss("authors_softmax", reduction="bin")(wt, et, ws, es, RAY)
-    full = RDCLoss("authors_softmax")(wt, et, ws, es, RAY)
+    soft = RDCLoss("softmax", reduction="bin")(wt, et, ws, es, RAY)
+    full = RDCLoss("softmax")(wt, et, ws, es, RAY)
     assert soft.item() == pytest.approx(full.item() / 3, rel=1e-6)
     with pytest.raises(ValueError, match="kl reduction"):
         rdc_loss(wt, et, ws, es, RAY, reduction="sum")
@@ -125,3 +126,48 @@ def test_ray_weights_give_the_weighted_mean_of_per_ray_kls():
         lambda a, b: rdc_loss(wt.double(), et.double(), a, b, RAY, ray_weights=torch.tensor([3.0, 1.0])), (w64, e64),
         eps=1e-3, atol=1e-3, rtol=1e-2,  # the loss computes in float32 whatever its input
     )
+
+
+def _authors_reference(w_teacher, w_student, T):
+    """mmdet's KnowledgeDistillationKLDivLoss on (rays, N) render weights, written from its formula in
+    float64: target = softmax(w_T / T), KL with log_softmax(w_S / T), reduction 'none', .mean(1),
+    times T^2, mean over rays."""
+    out = 0.0
+    for wt_r, ws_r in zip(w_teacher.tolist(), w_student.tolist()):
+        zt = [x / T for x in wt_r]
+        zs = [x / T for x in ws_r]
+        lt = math.log(sum(math.exp(z) for z in zt))
+        ls = math.log(sum(math.exp(z) for z in zs))
+        p = [math.exp(z - lt) for z in zt]
+        out += sum(pi * ((a - lt) - (b - ls)) for pi, a, b in zip(p, zt, zs)) / len(p) * T * T
+    return out / len(w_teacher)
+
+
+@pytest.mark.parametrize("T", [1.0, 10.0])
+def test_authors_variant_equals_mmdet_kd_kl_on_fixed_samples(T):
+    g = torch.Generator().manual_seed(0)
+    r, n = 5, 7
+    wt = torch.rand(r, n, generator=g, dtype=torch.float64) / n
+    ws = torch.rand(r, n, generator=g, dtype=torch.float64) / n
+    wt[:, -2:] = 0.0  # samples outside the box: weight 0, and they stay in the softmax and the mean
+    ws[:, -2:] = 0.0
+    ray = torch.arange(r).repeat_interleave(n)
+    got = rdc_loss(wt.reshape(-1), torch.zeros(r), ws.reshape(-1), torch.zeros(r), ray, variant="authors", temperature=T)
+    assert got.item() == pytest.approx(_authors_reference(wt, ws, T), rel=1e-6)  # (the loss is ~1e-5 at T = 10)
+    # the bin mean is part of the variant; kl_reduction does not change it
+    again = rdc_loss(wt.reshape(-1), torch.zeros(r), ws.reshape(-1), torch.zeros(r), ray, variant="authors",
+                     temperature=T, reduction="bin")
+    assert again.item() == got.item()
+    # at T = 1 it is the old softmax variant with the bin mean; at T = 10 it differs by T^2 besides the tempering
+    soft = rdc_loss(wt.reshape(-1), torch.zeros(r), ws.reshape(-1), torch.zeros(r), ray, variant="softmax",
+                    temperature=T, reduction="bin")
+    assert got.item() == pytest.approx(soft.item() * T * T, rel=1e-6)
+
+
+def test_rdc_temperature_must_be_positive():
+    wt, et, ws, es = _pair()
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="temperature must be a finite number > 0"):
+            rdc_loss(wt, et, ws, es, RAY, variant="authors", temperature=bad)
+    with pytest.raises(ValueError, match="rdc variant must be one of"):
+        rdc_loss(wt, et, ws, es, RAY, variant="author")

@@ -151,3 +151,38 @@ def test_ray_balance_weights_rdc_and_kl_by_the_teachers_class_and_leaves_sad():
     assert set(rdc_only(t, s, K, T, (H, W), generator=gen())) == {"loss_rdc"}
     with pytest.raises(ValueError, match="ray_balance"):
         RenderedDistillation(GRID, ray_balance=-0.5)
+
+
+def test_the_authors_configuration_renders_n_samples_on_every_masked_pixel():
+    import math
+
+    from radocc.ops import authors_num_samples
+
+    K, T, seg = _batch(1)
+    mask = torch.zeros(1, 6, H, W, dtype=torch.bool)
+    mask[0, :, 8:12, 10:30:3] = True
+    rd = RenderedDistillation(GRID, num_rays=0, sampler="fixed", rdc_variant="authors", rdc_temperature=10.0,
+                              kl_reduction="bin", density_mode="softplus", lambda_sad=0.0, lambda_rdc=1.0,
+                              lambda_kl=1.0, keep_renders=True)
+    t, s = _logits(0, 1), _logits(1, 1)
+    out = rd(t, s, K, T, (H, W), pixel_mask=mask)
+    r = rd.last
+    n = authors_num_samples(GRID)  # int(norm([21, 21, 5]) / 0.5) + 1
+    assert n == int(math.sqrt(21**2 + 21**2 + 5**2) / 0.5) + 1
+    assert len(r.rays) == int(mask.sum()) and r.student.samples.ray_counts.unique().tolist() == [n]
+    wt = r.teacher.weights.view(-1, n).double()
+    ws = r.student.weights.view(-1, n).double()
+    outside = r.student.samples.coef.abs().sum(1).view(-1, n) == 0
+    assert outside.any() and bool((ws[outside] == 0).all())  # out-of-box bins: weight 0, still counted
+    # mmdet's KD-KL on the (rays, N) weights at T = 10, from its formula
+    p = torch.softmax(wt / 10, 1)
+    ref = (p * (torch.log_softmax(wt / 10, 1) - torch.log_softmax(ws / 10, 1))).mean(1).mean() * 100
+    assert out["loss_rdc"].item() == pytest.approx(ref.item(), rel=1e-6)
+    ref_kl = torch.nn.functional.kl_div(torch.log_softmax(r.student.semantics, 1), torch.softmax(r.teacher.semantics, 1))
+    assert out["loss_kl"].item() == pytest.approx(ref_kl.item(), rel=1e-5)  # F.kl_div's default 'mean'
+    same = rd(t, t.clone(), K, T, (H, W), pixel_mask=mask)
+    assert same["loss_rdc"].item() == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="num_rays must be >= 0"):
+        RenderedDistillation(GRID, num_rays=-1)
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        RenderedDistillation(GRID, sampler="cone")

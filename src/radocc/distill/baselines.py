@@ -9,12 +9,14 @@
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
-    "prob_kd_loss", "feature_kd_loss", "silog_loss",
+    "prob_kd_loss", "feature_kd_loss", "silog_loss", "PROB_KD_AXES",
     "ProbKDLoss", "FeatureKDLoss", "BEVDistillLoss", "SILogLoss",
 ]
 
@@ -26,23 +28,45 @@ def _masked_mean(values: Tensor, mask: Tensor | None) -> Tensor:
     return (values * m).sum() / m.sum().clamp(min=1.0)
 
 
+PROB_KD_AXES = ("class", "x")
+
+
 def prob_kd_loss(
-    logits_teacher: Tensor, logits_student: Tensor, temperature: float = 1.0, mask: Tensor | None = None
+    logits_teacher: Tensor, logits_student: Tensor, temperature: float = 1.0, mask: Tensor | None = None,
+    axis: str = "class", reduction: str = "sum",
 ) -> Tensor:
-    """Hinton KD on voxel class probabilities.
+    """Hinton KD on voxel class probabilities (and the authors' occupancy-logit KD).
 
     Args:
         logits_teacher, logits_student: (B, C, X, Y, Z) class logits (class axis 1).
-        temperature: T; the loss is multiplied by T^2 as Hinton et al. do.
-        mask: optional (B, X, Y, Z) bool, voxels that count.
+        temperature: T > 0; the loss is multiplied by T^2 as Hinton et al. (and mmdet) do.
+        mask: optional (B, X, Y, Z) bool, voxels that count (``axis="class"`` only).
+        axis: ``"class"``: softmax over the classes (Hinton, DESIGN.md). ``"x"``: softmax along the
+            grid's x axis, which is what the authors' code computes: mmdet's
+            ``KnowledgeDistillationKLDivLoss`` applies its softmax to dim 1 of their (B, X, Y, Z, C)
+            logits. Reproduced as an option, documented as their bug.
+        reduction: over the softmax axis, ``"sum"`` (the KL) or ``"mean"`` (mmdet's ``.mean(1)``).
     Returns:
-        () mean over (masked) voxels of KL(p_T || p_S).
+        () the mean over (masked) voxels (``"class"``) or over every other entry (``"x"``: B, Y, Z, C)
+        of the KL, times T^2.
     """
     if logits_teacher.shape != logits_student.shape:
         raise ValueError(f"logits must match, got {tuple(logits_teacher.shape)} and {tuple(logits_student.shape)}")
-    log_p = F.log_softmax(logits_teacher.detach().float() / temperature, dim=1)
-    log_q = F.log_softmax(logits_student.float() / temperature, dim=1)
-    kl = (log_p.exp() * (log_p - log_q)).sum(dim=1)
+    if axis not in PROB_KD_AXES:
+        raise ValueError(f"prob KD axis must be one of {PROB_KD_AXES}, got {axis!r}")
+    if reduction not in ("sum", "mean"):
+        raise ValueError(f"prob KD reduction must be 'sum' or 'mean', got {reduction!r}")
+    if not (temperature > 0 and math.isfinite(temperature)):
+        raise ValueError(f"prob KD temperature must be a finite number > 0, got {temperature}")
+    dim = 1 if axis == "class" else 2
+    log_p = F.log_softmax(logits_teacher.detach().float() / temperature, dim=dim)
+    log_q = F.log_softmax(logits_student.float() / temperature, dim=dim)
+    terms = log_p.exp() * (log_p - log_q)
+    kl = terms.sum(dim=dim) if reduction == "sum" else terms.mean(dim=dim)
+    if axis == "x":
+        if mask is not None:
+            raise ValueError("a voxel mask needs axis='class' (the x-axis form reduces over voxels)")
+        return kl.mean() * temperature**2
     return _masked_mean(kl, mask) * temperature**2
 
 
@@ -79,12 +103,12 @@ def silog_loss(
 class ProbKDLoss(nn.Module):
     """Module wrapper of :func:`prob_kd_loss`."""
 
-    def __init__(self, temperature: float = 1.0) -> None:
+    def __init__(self, temperature: float = 1.0, axis: str = "class", reduction: str = "sum") -> None:
         super().__init__()
-        self.temperature = temperature
+        self.temperature, self.axis, self.reduction = temperature, axis, reduction
 
     def forward(self, logits_teacher, logits_student, mask=None):
-        return prob_kd_loss(logits_teacher, logits_student, self.temperature, mask)
+        return prob_kd_loss(logits_teacher, logits_student, self.temperature, mask, self.axis, self.reduction)
 
 
 class FeatureKDLoss(nn.Module):

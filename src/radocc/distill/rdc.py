@@ -5,6 +5,19 @@ escaped mass is the last bin, so R sums to 1. L_rdc = mean over rays of KL(R_tea
 Teacher and student must be rendered on the same samples (same rays, same sampler), which
 :class:`radocc.distill.RenderedDistillation` guarantees.
 
+Variants (``variant=``):
+
+- ``"kl"``: the paper's text and DESIGN.md, with the escaped-mass bin.
+- ``"authors"``: the authors' public code exactly (mmdet's ``KnowledgeDistillationKLDivLoss`` on the
+  per-sample render weights): per ray p = softmax(w_T / T), q = softmax(w_S / T) over the ray's N
+  samples, KL(p || q) averaged over the N bins (``.mean(1)``), times T^2, then the mean over rays. It
+  is meant for the ``"fixed"`` sampler, whose rays all have the same N samples with the ones outside
+  the box kept at weight 0 (those bins stay in the softmax and the mean). No escaped bin.
+- ``"softmax"``: the softmax of the raw weights / T over whatever samples a ray has (the ``voxel`` or
+  ``uniform`` sampler keeps only those inside the box), without T^2 and without the escaped bin. It
+  was called ``"authors_softmax"`` (that name is still read), but it equals the authors' loss only at
+  T = 1 with every sample inside the box and the bin mean.
+
 A student bin can be exactly 0 (a fully opaque sample earlier on the ray) where the teacher's is not;
 KL would be infinite there. Both distributions are therefore mixed with the uniform one with weight
 ``smoothing`` (R <- (1 - s) R + s / (N + 1)), which keeps the loss finite and its gradient non-zero,
@@ -13,12 +26,15 @@ measurably where the bins are not tiny.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 
-__all__ = ["rdc_loss", "RDCLoss", "RDC_VARIANTS", "KL_REDUCTIONS"]
+__all__ = ["rdc_loss", "RDCLoss", "RDC_VARIANTS", "KL_REDUCTIONS", "check_rdc_variant"]
 
-RDC_VARIANTS = ("kl", "authors_softmax")
+RDC_VARIANTS = ("kl", "softmax", "authors")
+_LEGACY_VARIANTS = {"authors_softmax": "softmax"}  # configs and checkpoints written before the rename
 KL_REDUCTIONS = ("ray", "bin")
 
 
@@ -60,24 +76,24 @@ def rdc_loss(
         escaped_teacher, escaped_student: (R,) escaped mass T_{N+1} of each ray.
         ray_indices: (S,) int64 ray of each sample (non-decreasing).
         num_rays: R (defaults to ``escaped_teacher.shape[0]``).
-        variant: ``"kl"`` (the paper's definition, with the escaped-mass bin) or
-            ``"authors_softmax"``: softmax of the raw weights / ``temperature`` over each ray's
-            samples, no escaped mass, as the authors' public code does.
-        temperature: only for ``"authors_softmax"``.
+        variant: ``"kl"`` (the paper's definition, with the escaped-mass bin), ``"authors"`` (the
+            authors' code: tempered softmax over the ray's samples, bin mean, times T^2) or
+            ``"softmax"`` (tempered softmax, no T^2); see the module docstring.
+        temperature: T of ``"authors"`` and ``"softmax"`` (> 0).
         smoothing: uniform mixing weight of both distributions (see module docstring).
         reduction: ``"ray"`` (DESIGN.md: the mean over rays of each ray's KL) or ``"bin"``: each
-            ray's KL divided by its number of bins (N + 1, or N for ``"authors_softmax"``) before the
+            ray's KL divided by its number of bins (N + 1, or N for ``"softmax"``) before the
             mean, i.e. the mean over all (ray, bin) terms, as ``F.kl_div(reduction="mean")`` and
             mmdet's ``KnowledgeDistillationKLDivLoss`` (``.mean(1)``) compute it in the authors' code.
-            The paper's loss weights were set with that convention.
+            The paper's loss weights were set with that convention. ``"authors"`` always takes the
+            bin mean (it is part of its definition).
         ray_weights: (R,) non-negative weight of each ray, or None (all 1): the mean over rays becomes
             sum_r w_r KL_r / sum_r w_r over the rays that have a sample (see
             :func:`radocc.distill.ray_class_weights`).
     Returns:
         () scalar, the (weighted) mean over rays that have at least one sample (0 if none has).
     """
-    if variant not in RDC_VARIANTS:
-        raise ValueError(f"rdc variant must be one of {RDC_VARIANTS}, got {variant!r}")
+    variant = check_rdc_variant(variant, temperature)
     if reduction not in KL_REDUCTIONS:
         raise ValueError(f"kl reduction must be one of {KL_REDUCTIONS}, got {reduction!r}")
     r = escaped_teacher.shape[0] if num_rays is None else num_rays
@@ -102,7 +118,9 @@ def rdc_loss(
         per_sample = torch.xlogy(p, p) - torch.xlogy(p, q)
         kl = _segment_sum(per_sample, ray_indices, r) + torch.xlogy(p_esc, p_esc) - torch.xlogy(p_esc, q_esc)
     else:
-        zt, zs = wt / temperature, ws / temperature
+        # float64: with weights in [0, 1] and T = 10 the two log-normalisers agree to ~1e-3 and the KL is
+        # their difference minus a mean of the same size, ~1e-6; float32 would lose most of its digits
+        zt, zs = wt.double() / temperature, ws.double() / temperature
         # softmax within each ray: the weights are in [0, 1], so exp cannot overflow
         et_, es_ = torch.exp(zt), torch.exp(zs)
         log_nt = torch.log(_segment_sum(et_, ray_indices, r).clamp(min=1e-30))
@@ -110,9 +128,23 @@ def rdc_loss(
         log_p = zt - log_nt[ray_indices]
         log_q = zs - log_ns[ray_indices]
         kl = _segment_sum(torch.exp(log_p) * (log_p - log_q), ray_indices, r)
-    if reduction == "bin":
+        if variant == "authors":
+            kl = kl * temperature**2
+        kl = kl.to(ws.dtype)
+    if reduction == "bin" or variant == "authors":
         kl = kl / (counts + (1 if variant == "kl" else 0)).clamp(min=1).to(kl.dtype)
     return weighted_ray_mean(kl, ray_weights, has)
+
+
+def check_rdc_variant(variant: str, temperature: float = 1.0) -> str:
+    """The variant's current name (``"authors_softmax"`` is read as ``"softmax"``); refuses an unknown
+    one and a temperature that is not a finite number > 0."""
+    variant = _LEGACY_VARIANTS.get(variant, variant)
+    if variant not in RDC_VARIANTS:
+        raise ValueError(f"rdc variant must be one of {RDC_VARIANTS}, got {variant!r}")
+    if not (temperature > 0 and math.isfinite(temperature)):
+        raise ValueError(f"rdc temperature must be a finite number > 0, got {temperature}")
+    return variant
 
 
 class RDCLoss(nn.Module):
@@ -121,8 +153,7 @@ class RDCLoss(nn.Module):
     def __init__(self, variant: str = "kl", temperature: float = 1.0, smoothing: float = 1e-6,
                  reduction: str = "ray") -> None:
         super().__init__()
-        if variant not in RDC_VARIANTS:
-            raise ValueError(f"rdc variant must be one of {RDC_VARIANTS}, got {variant!r}")
+        variant = check_rdc_variant(variant, temperature)
         if reduction not in KL_REDUCTIONS:
             raise ValueError(f"kl reduction must be one of {KL_REDUCTIONS}, got {reduction!r}")
         self.variant, self.temperature, self.smoothing, self.reduction = variant, temperature, smoothing, reduction

@@ -8,13 +8,14 @@ import torch
 from torch import Tensor, nn
 
 from radocc.distill.baselines import silog_loss
-from radocc.distill.rdc import KL_REDUCTIONS, RDC_VARIANTS, rdc_loss
+from radocc.distill.rdc import KL_REDUCTIONS, check_rdc_variant, rdc_loss
 from radocc.distill.rsc import sad_loss, semantic_kl_loss
 from radocc.ops import (
     RenderOutput,
     VoxelGrid,
     density_from_logits,
     make_samples,
+    ray_depth_scale,
     rays_from_pixels,
     render_samples,
     sample_pixels,
@@ -22,6 +23,7 @@ from radocc.ops import (
 )
 from radocc.ops.density import DENSITY_MODES
 from radocc.ops.rays import Rays
+from radocc.ops.samplers import SAMPLERS
 
 __all__ = ["RenderedDistillation", "DistillRenders", "ray_class_weights"]
 
@@ -73,13 +75,20 @@ class RenderedDistillation(nn.Module):
     """Rendering-assisted distillation (RDC + RSC) between a frozen teacher and a student.
 
     Call it with both models' occupancy logits (B, C+1, X, Y, Z) and the batch's cameras. It draws
-    ``num_rays`` pixels across all views of the batch, renders both volumes on the same samples
-    (the teacher under ``no_grad``), and returns a dict of named, weighted losses.
+    ``num_rays`` pixels across all views of the batch (among those ``pixel_mask`` allows), renders
+    both volumes on the same samples (the teacher under ``no_grad``), and returns a dict of named,
+    weighted losses. The paper's recipe is the default; the authors' code is ``sampler="fixed"``,
+    ``rdc_variant="authors"``, ``rdc_temperature=10``, ``kl_reduction="bin"``,
+    ``density_mode="softplus"``, ``num_rays=0`` with a LiDAR ``pixel_mask`` (``configs/recipes/``).
 
     Args:
         grid: the voxel grid of the logits.
-        num_rays: rays drawn per call across the whole batch (paper: 80,000).
-        sampler, step_size, early_stop_eps: renderer settings (see :func:`radocc.ops.render_volume`).
+        num_rays: rays drawn per call across the whole batch (paper: 80,000); 0 = every pixel the
+            mask allows (the authors: every pixel with a LiDAR return).
+        sampler, step_size, early_stop_eps: renderer settings (see :func:`radocc.ops.render_volume`);
+            ``"fixed"`` is the authors' sampler (N samples per ray at z-depth steps of
+            ``fixed_stepsize`` voxels, see :func:`radocc.ops.sample_fixed`).
+        fixed_stepsize: the ``"fixed"`` sampler's step in voxel units (the authors' depth-bin step, 0.5).
         density_mode: how logits become density (``"prob"`` or ``"softplus"``).
         lambda_rdc, lambda_sad, lambda_kl: loss weights (paper supp. Table 2 best: 100, 10, 10);
             a weight of 0 switches that loss off.
@@ -91,6 +100,10 @@ class RenderedDistillation(nn.Module):
         ray_balance: ``power`` of :func:`ray_class_weights` for the RDC and semantic-KL means over
             rays (0 = the plain mean of the paper and DESIGN.md; 1 = every class the teacher renders
             weighs the same); SAD is unchanged.
+        lambda_render_depth, lambda_render_sem: the student's own rendering supervision (RenderOcc,
+            the authors' ``use_nerf_loss``): SILog of its rendered z-depth against the LiDAR z-depth,
+            and CE of its rendered semantics against the LiDAR class, on the rays whose pixel has a
+            return (``lidar_depth`` / ``lidar_class`` maps). Off by default; no teacher is needed for them.
         free_index: channel of the free class.
     """
 
@@ -112,26 +125,37 @@ class RenderedDistillation(nn.Module):
         free_index: int = -1,
         keep_renders: bool = False,
         ray_balance: float = 0.0,
+        fixed_stepsize: float = 0.5,
+        lambda_render_depth: float = 0.0,
+        lambda_render_sem: float = 0.0,
     ) -> None:
         super().__init__()
         if density_mode not in DENSITY_MODES:
             raise ValueError(f"density_mode must be one of {DENSITY_MODES}, got {density_mode!r}")
-        if rdc_variant not in RDC_VARIANTS:
-            raise ValueError(f"rdc_variant must be one of {RDC_VARIANTS}, got {rdc_variant!r}")
+        if sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+        rdc_variant = check_rdc_variant(rdc_variant, rdc_temperature)
         if kl_reduction not in KL_REDUCTIONS:
             raise ValueError(f"kl_reduction must be one of {KL_REDUCTIONS}, got {kl_reduction!r}")
-        if num_rays <= 0:
-            raise ValueError(f"num_rays must be positive, got {num_rays}")
+        if num_rays < 0:
+            raise ValueError(f"num_rays must be >= 0 (0 = every allowed pixel), got {num_rays}")
         for name, value in (("lambda_rdc", lambda_rdc), ("lambda_sad", lambda_sad), ("lambda_kl", lambda_kl),
-                            ("lambda_silog", lambda_silog), ("ray_balance", ray_balance)):
+                            ("lambda_silog", lambda_silog), ("ray_balance", ray_balance),
+                            ("lambda_render_depth", lambda_render_depth), ("lambda_render_sem", lambda_render_sem)):
             if not (value >= 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value}")
         self.grid, self.num_rays, self.sampler, self.step_size = grid, num_rays, sampler, step_size
         self.density_mode, self.free_index, self.early_stop_eps = density_mode, free_index, early_stop_eps
         self.lambda_rdc, self.lambda_sad, self.lambda_kl, self.lambda_silog = lambda_rdc, lambda_sad, lambda_kl, lambda_silog
         self.rdc_variant, self.rdc_temperature, self.kl_reduction = rdc_variant, rdc_temperature, kl_reduction
-        self.keep_renders, self.ray_balance = keep_renders, ray_balance
+        self.keep_renders, self.ray_balance, self.fixed_stepsize = keep_renders, ray_balance, fixed_stepsize
+        self.lambda_render_depth, self.lambda_render_sem = lambda_render_depth, lambda_render_sem
         self.last: DistillRenders | None = None
+
+    @property
+    def needs_teacher(self) -> bool:
+        """Whether any loss compares with the teacher (the render supervision alone does not)."""
+        return self.lambda_rdc > 0 or self.lambda_sad > 0 or self.lambda_kl > 0 or self.lambda_silog > 0
 
     def _render(self, logits: Tensor, samples, need_sem: bool) -> RenderOutput:
         density = density_from_logits(logits, self.density_mode, self.free_index, self.grid.voxel_size[0])
@@ -140,7 +164,7 @@ class RenderedDistillation(nn.Module):
 
     def forward(
         self,
-        teacher_logits: Tensor,
+        teacher_logits: Tensor | None,
         student_logits: Tensor,
         K: Tensor,
         cam2ego: Tensor,
@@ -150,21 +174,29 @@ class RenderedDistillation(nn.Module):
         segments: Tensor | None = None,
         pixel_mask: Tensor | None = None,
         generator: torch.Generator | None = None,
+        lidar_depth: Tensor | None = None,
+        lidar_class: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Weighted distillation losses.
 
         Args:
-            teacher_logits, student_logits: (B, C+1, X, Y, Z) on ``grid``.
+            teacher_logits, student_logits: (B, C+1, X, Y, Z) on ``grid`` (the teacher's may be None
+                when only the render supervision is on).
             K: (B, N, 3, 3); cam2ego: (B, N, 4, 4); image_size: (H, W) of the (augmented) images.
             img_aug: (B, N, 3, 3) or None; bda: (B, 4, 4) or None.
             segments: (B, N, H, W) int segment map per view (-1 = none), needed by SAD.
             pixel_mask: (B, N, H, W) bool, pixels rays may be drawn from.
             generator: for the ray draw.
+            lidar_depth: (B, N, H, W) z-depth of the LiDAR return in each pixel (0 = none), needed by
+                ``lambda_render_depth``; lidar_class: (B, N, H, W) int64 its lidarseg class 1..16
+                (0 = none or 'others'), needed by ``lambda_render_sem``.
         Returns:
-            dict with ``loss_rdc``, ``loss_sad``, ``loss_kl``, ``loss_silog`` for each loss whose
-            weight is > 0, already multiplied by its weight.
+            dict with ``loss_rdc``, ``loss_sad``, ``loss_kl``, ``loss_silog``, ``loss_render_depth``,
+            ``loss_render_sem`` for each loss whose weight is > 0, already multiplied by its weight.
         """
-        if teacher_logits.shape != student_logits.shape:
+        if self.needs_teacher and teacher_logits is None:
+            raise ValueError("the distillation losses need the teacher's logits")
+        if teacher_logits is not None and teacher_logits.shape != student_logits.shape:
             raise ValueError(
                 f"teacher and student logits must match, got {tuple(teacher_logits.shape)} and "
                 f"{tuple(student_logits.shape)}"
@@ -173,28 +205,38 @@ class RenderedDistillation(nn.Module):
             raise ValueError(f"logits must be (B, C+1, {', '.join(map(str, self.grid.shape))}), got {tuple(student_logits.shape)}")
         b, n = K.shape[:2]
         h, w = image_size
-        if segments is not None and tuple(segments.shape) != (b, n, h, w):
-            raise ValueError(f"segments must be (B, N, H, W) = {(b, n, h, w)}, got {tuple(segments.shape)}")
+        for name, m in (("segments", segments), ("lidar_depth", lidar_depth), ("lidar_class", lidar_class)):
+            if m is not None and tuple(m.shape) != (b, n, h, w):
+                raise ValueError(f"{name} must be (B, N, H, W) = {(b, n, h, w)}, got {tuple(m.shape)}")
         if self.lambda_sad > 0 and segments is None:
             raise ValueError("SAD needs segments (B, N, H, W); pass segments= or set lambda_sad=0")
-        bi, vi, pix = sample_pixels(self.num_rays, b, n, h, w, mask=pixel_mask, generator=generator, device=K.device)
+        if self.lambda_render_depth > 0 and lidar_depth is None:
+            raise ValueError("the render depth supervision needs lidar_depth (B, N, H, W)")
+        if self.lambda_render_sem > 0 and lidar_class is None:
+            raise ValueError("the render semantic supervision needs lidar_class (B, N, H, W)")
+        num = self.num_rays if self.num_rays > 0 else b * n * h * w
+        bi, vi, pix = sample_pixels(num, b, n, h, w, mask=pixel_mask, generator=generator, device=K.device)
         rays = rays_from_pixels(bi, vi, pix, K, cam2ego, img_aug, bda)
-        samples = make_samples(rays, self.grid, self.sampler, self.step_size)
+        zscale = ray_depth_scale(rays, cam2ego, bda)
+        samples = make_samples(rays, self.grid, self.sampler, self.step_size, depth_scale=zscale,
+                               fixed_stepsize=self.fixed_stepsize)
         need_sem = self.lambda_sad > 0 or self.lambda_kl > 0
         balance = self.ray_balance > 0 and (self.lambda_rdc > 0 or self.lambda_kl > 0)
-        with torch.no_grad():
-            teacher = self._render(teacher_logits.detach(), samples, need_sem or balance)
-            ray_w = ray_class_weights(teacher.semantics, teacher.escaped, self.ray_balance) if balance else None
-        student = self._render(student_logits, samples, need_sem)
+        teacher, ray_w = None, None
+        if self.needs_teacher:
+            with torch.no_grad():
+                teacher = self._render(teacher_logits.detach(), samples, need_sem or balance)
+                ray_w = ray_class_weights(teacher.semantics, teacher.escaped, self.ray_balance) if balance else None
+        student = self._render(student_logits, samples, need_sem or self.lambda_render_sem > 0)
         losses: dict[str, Tensor] = {}
         if self.lambda_rdc > 0:
             losses["loss_rdc"] = self.lambda_rdc * rdc_loss(
                 teacher.weights, teacher.escaped, student.weights, student.escaped, samples.ray_indices,
                 len(rays), self.rdc_variant, self.rdc_temperature, reduction=self.kl_reduction, ray_weights=ray_w,
             )
+        px = pix.long()
         seg_ids = None
         if segments is not None:
-            px = pix.long()
             seg_ids = segments[bi, vi, px[:, 1], px[:, 0]].long()
         if self.lambda_sad > 0:
             losses["loss_sad"] = self.lambda_sad * sad_loss(teacher.semantics, student.semantics, seg_ids, bi * n + vi)
@@ -202,5 +244,14 @@ class RenderedDistillation(nn.Module):
             losses["loss_kl"] = self.lambda_kl * semantic_kl_loss(teacher.semantics, student.semantics, self.kl_reduction, ray_w)
         if self.lambda_silog > 0:
             losses["loss_silog"] = self.lambda_silog * silog_loss(teacher.depth, student.depth, teacher.escaped < 0.5)
+        if self.lambda_render_depth > 0:
+            target = lidar_depth[bi, vi, px[:, 1], px[:, 0]].to(student.depth.dtype)
+            losses["loss_render_depth"] = self.lambda_render_depth * silog_loss(target, student.depth / zscale, target > 0)
+        if self.lambda_render_sem > 0:
+            cls = lidar_class[bi, vi, px[:, 1], px[:, 0]].long()
+            ok = cls > 0
+            ce = (torch.nn.functional.cross_entropy(student.semantics[ok].float(), cls[ok]) if ok.any()
+                  else student.semantics.sum() * 0.0)
+            losses["loss_render_sem"] = self.lambda_render_sem * ce
         self.last = DistillRenders(rays, teacher, student, seg_ids) if self.keep_renders else None
         return losses
