@@ -27,6 +27,13 @@ def load_variants(path: str | Path) -> tuple[dict, dict]:
     for name, v in variants.items():
         if v.get("stage") not in ("baseline", "distill"):
             raise ValueError(f"{path}: variant {name!r}: stage must be 'baseline' or 'distill', got {v.get('stage')!r}")
+        if "recipe" in v:
+            from radocc.models.config import load_recipe
+
+            try:
+                load_recipe(v["recipe"])
+            except ValueError as err:
+                raise ValueError(f"{path}: variant {name!r}: {err}") from err
         _build(TrainConfig, dict(v.get("train", {})), f"{path}:variants.{name}.train")
         _build(StudentConfig, dict(v.get("student", {})), f"{path}:variants.{name}.student")
         if "init" in v:
@@ -64,11 +71,15 @@ def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
     student = _tuples_to_lists(dataclasses.asdict(base.student))
     student.update(variant.get("student", {}))
     train = dict(dataclasses.asdict(base.train))
+    if variant.get("recipe"):  # the recipe first, then the variant's own [train] fields
+        from radocc.models.config import load_recipe
+
+        train.update(load_recipe(variant["recipe"]))
     train.update(variant.get("train", {}))
     train.update(seed=seed, max_steps=steps)
     if train.get("segments") == "slic":
         train["segments"] = str(world / "segments-slic")
-    return dataclasses.replace(base, train=_build(TrainConfig, train, "variant"),
+    return dataclasses.replace(base, recipe=variant.get("recipe", base.recipe), train=_build(TrainConfig, train, "variant"),
                                student=_build(StudentConfig, student, "variant"))
 
 

@@ -11,6 +11,10 @@ def run_train(args: argparse.Namespace) -> int:
     from radocc.models import load_config
 
     cfg = load_config(args.config)
+    if args.recipe:
+        from radocc.models.config import apply_recipe
+
+        cfg = apply_recipe(cfg, args.recipe)
     if args.skip_bad:
         import dataclasses
 
@@ -37,6 +41,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="index from `radocc prepare`")
     p.add_argument("--stage", choices=("teacher", "baseline", "distill"), required=True)
     p.add_argument("--teacher", default=None, help="teacher checkpoint (stage distill)")
+    p.add_argument("--recipe", default=None,
+                   help="distillation recipe over the preset's [train] table: paper, authors_r50, authors_swinb "
+                        "(configs/recipes/)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, CSV and TensorBoard logs)")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")

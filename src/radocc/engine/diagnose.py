@@ -159,7 +159,8 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     import torch.nn.functional as F
 
     from radocc.data.dataset import OccDataset, collate
-    from radocc.engine.module import camera_inputs, occupancy_loss, predict_logits, rendered_distillation, select_mask
+    from radocc.engine.module import (camera_inputs, occupancy_loss, predict_logits, rendered_distillation, rendered_losses,
+                                      select_mask)
     from radocc.engine.run import build_model, data_config, load_checkpoint
 
     if through not in ("logits", "params"):
@@ -171,8 +172,8 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     t = dataclasses.replace(scfg.train, **(train_overrides or {}))
     smodel = build_model(scfg, sstage, sstate, where=str(student)).eval()
     tmodel = build_model(tcfg, "teacher", tstate, where=str(teacher)).eval()
-    grid = scfg.grid.build()
-    rd = rendered_distillation(grid, t)
+    dcfg = dataclasses.replace(scfg, train=t)
+    rd = rendered_distillation(dcfg)
     ds = OccDataset(index, "train", data_config(scfg, "distill", segments=t.lambda_sad > 0), train=True, seed=seed)
     picks = spread(len(ds), max_samples)
     ids = _class_index(classes) if classes else []
@@ -197,9 +198,7 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
             return torch.cat([(torch.zeros_like(q) if g is None else g).flatten().double() for q, g in zip(params, gs)])
 
         terms = {"loss_occ": occupancy_loss(z, batch["semantics"], select_mask(batch, t.loss_mask), None)}
-        terms.update(rd(tz, z, batch["K"], batch["cam2ego"], tuple(batch["images"].shape[-2:]), batch["img_aug"],
-                        batch["bda"], segments=batch.get("segments"),
-                        generator=torch.Generator().manual_seed(seed * 1_000_003 + j)))
+        terms.update(rendered_losses(rd, dcfg, batch, tz, z, torch.Generator().manual_seed(seed * 1_000_003 + j)))
         grads = {k: grad_of(v) for k, v in terms.items()}
         g_ce = grads["loss_occ"]
         if ids:

@@ -81,6 +81,48 @@ def depth_targets(batch: dict, student_cfg, feat_hw: tuple[int, int]) -> Tensor:
     return depth_bin_index(torch.stack(maps), s.depth_min, s.depth_max, s.depth_step)
 
 
+RAY_PIXELS = ("all", "lidar")
+
+
+def lidar_pixel_maps(batch: dict, depth_range: tuple[float, float]) -> tuple[Tensor, Tensor]:
+    """Per pixel of every augmented image, the z-depth and lidarseg class of the nearest keyframe LiDAR
+    return (the rays' own ``img_aug`` / ``bda``): the authors' ``render_gt_depth`` and ``img_semantic``.
+
+    Args:
+        batch: a collated batch with ``points`` (keyframe returns: time lag 0) and, when the sample has
+            them, ``lidarseg_points`` / ``lidarseg_labels`` (the keyframe sweep, 16 classes, 0 = ignore).
+        depth_range: [min, max) z-depth a return must have (the authors: BEVDet's 1-45 m).
+    Returns:
+        depth: (B, N, H, W) metres, 0 where no return in range; cls: (B, N, H, W) int64 1..16, 0 = none.
+    Raises:
+        ValueError naming the sample when a sample has no LiDAR return in range in any camera.
+    """
+    from radocc.ops.depth import pixel_maps_from_points
+
+    image_hw = tuple(batch["images"].shape[-2:])
+    depths, classes = [], []
+    for i in range(batch["images"].shape[0]):
+        if "lidarseg_points" in batch:
+            pts, lab = batch["lidarseg_points"][i], batch["lidarseg_labels"][i]
+        elif "points" in batch:
+            pts = batch["points"][i]
+            pts = (pts[pts[:, 4] == 0] if pts.shape[1] > 4 else pts)[:, :3]
+            lab = torch.zeros(len(pts), dtype=torch.long)
+        else:
+            pts, lab = torch.zeros(0, 3), torch.zeros(0, dtype=torch.long)
+        dev = batch["K"].device
+        d, c = pixel_maps_from_points(pts.to(dev, batch["K"].dtype), lab.to(dev), batch["K"][i], batch["cam2ego"][i],
+                                      batch["img_aug"][i], batch["bda"][i], image_hw)
+        ok = (d >= depth_range[0]) & (d < depth_range[1])
+        if not ok.any():
+            token = batch["token"][i] if "token" in batch else f"#{i}"
+            raise ValueError(f"ray_pixels = 'lidar': sample {token} has no LiDAR return at "
+                             f"{depth_range[0]:g}-{depth_range[1]:g} m in any camera")
+        depths.append(torch.where(ok, d, torch.zeros_like(d)))
+        classes.append(torch.where(ok, c, torch.zeros_like(c)))
+    return torch.stack(depths), torch.stack(classes)
+
+
 def voxelise_lidarseg(points: Tensor, labels: Tensor, grid) -> tuple[Tensor, Tensor]:
     """Sparse supervision from one LiDAR sweep: each voxel that holds points takes their majority
     lidarseg class (1..16 = Occ3D 1..16; label 0 = ignore, never counted).
@@ -122,10 +164,14 @@ class OccupancyModule(L.LightningModule):
         self.save_hyperparameters({"config": dataclasses.asdict(cfg), "stage": stage})
         self.model = FusionTeacher(cfg) if stage == "teacher" else CameraStudent(cfg)
         self.frozen_teacher = None
+        self.distill = None
         self.register_buffer("class_weight", class_weight if class_weight is not None else torch.ones(cfg.student.num_classes))
         self.use_class_weight = class_weight is not None
         self.bad_steps = 0
         self._skip_update = False
+        t = cfg.train
+        if t.ray_pixels not in RAY_PIXELS:
+            raise ValueError(f"[train] ray_pixels must be one of {RAY_PIXELS}, got {t.ray_pixels!r}")
         if stage == "distill":
             if teacher is None:
                 raise ValueError("stage 'distill' needs a trained teacher (--teacher CKPT)")
@@ -133,12 +179,15 @@ class OccupancyModule(L.LightningModule):
             for p in teacher.parameters():
                 p.requires_grad_(False)
             self.__dict__["frozen_teacher"] = teacher  # not a submodule: never in the optimizer or the checkpoint
-            t = cfg.train
             if t.teacher_source not in ("model", "labels"):
                 raise ValueError(f"[train] teacher_source must be 'model' or 'labels', got {t.teacher_source!r}")
             if not 0.0 <= t.distill_start < 1.0:
                 raise ValueError(f"[train] distill_start must be in [0, 1), got {t.distill_start}")
-            self.distill = rendered_distillation(cfg.grid.build(), t)
+            self.distill = rendered_distillation(cfg, t)
+        elif stage == "baseline" and (t.lambda_render_depth > 0 or t.lambda_render_sem > 0):
+            # the student's own rendering supervision needs no teacher: the baseline has it too
+            self.distill = rendered_distillation(cfg, dataclasses.replace(t, lambda_rdc=0.0, lambda_sad=0.0,
+                                                                          lambda_kl=0.0, lambda_silog=0.0))
 
     def forward(self, batch: dict) -> dict:
         if self.stage == "teacher":
@@ -170,17 +219,17 @@ class OccupancyModule(L.LightningModule):
                 t_logits = oracle_logits(batch["semantics"], out["logits"].shape[1]).to(out["logits"].dtype)
             else:
                 t_logits = tout["logits"]
-            b = batch["images"]
-            losses.update(self.distill(t_logits, out["logits"], batch["K"], batch["cam2ego"], tuple(b.shape[-2:]),
-                                       batch["img_aug"], batch["bda"], segments=batch.get("segments"),
-                                       generator=torch.Generator().manual_seed(t.seed * 1_000_003 + self.global_step)))
+            losses.update(self._render_losses(batch, t_logits, out["logits"]))
             if t.lambda_prob_kd > 0:
-                losses["loss_prob_kd"] = t.lambda_prob_kd * prob_kd_loss(tout["logits"], out["logits"])
+                losses["loss_prob_kd"] = t.lambda_prob_kd * prob_kd_loss(
+                    tout["logits"], out["logits"], t.prob_kd_temperature, axis=t.prob_kd_axis, reduction=t.prob_kd_reduction)
             if t.lambda_feature_kd > 0:
                 f_t, f_s = tout["features"], out["features"]
                 if f_t.shape[1] != f_s.shape[1]:
                     f_t = f_t[:, : f_s.shape[1]]  # the teacher's fused features are at least as wide
                 losses["loss_feature_kd"] = t.lambda_feature_kd * feature_kd_loss(f_t, f_s)
+        if self.stage == "baseline" and self.distill is not None:
+            losses.update(self._render_losses(batch, None, out["logits"]))
         loss = sum(losses.values())
         bad_ranks = self._non_finite_ranks(loss)
         if bad_ranks:
@@ -205,6 +254,11 @@ class OccupancyModule(L.LightningModule):
             self.log(f"train/{k}", v.detach(), prog_bar=k == "loss_occ", batch_size=b_size(batch))
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=b_size(batch))
         return loss
+
+    def _render_losses(self, batch: dict, teacher_logits: Tensor | None, student_logits: Tensor) -> dict:
+        """This step's rendered losses; the rays are a function of (seed, step)."""
+        gen = torch.Generator().manual_seed(self.cfg.train.seed * 1_000_003 + self.global_step)
+        return rendered_losses(self.distill, self.cfg, batch, teacher_logits, student_logits, gen)
 
     def optimizer_step(self, epoch, batch_idx, optimizer, optimizer_closure=None) -> None:
         """Runs the step's closure (training_step, then backward) first, then the update, which a step
@@ -232,12 +286,30 @@ class OccupancyModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
-def rendered_distillation(grid, t) -> RenderedDistillation:
-    """The :class:`RenderedDistillation` a ``[train]`` table (``TrainConfig``) describes."""
-    return RenderedDistillation(grid, num_rays=t.num_rays, lambda_rdc=t.lambda_rdc, lambda_sad=t.lambda_sad,
-                                lambda_kl=t.lambda_kl, lambda_silog=t.lambda_silog, rdc_variant=t.rdc_variant,
+def rendered_distillation(cfg: ModelConfig, t=None) -> RenderedDistillation:
+    """The :class:`RenderedDistillation` a config's ``[train]`` table (or ``t``, a ``TrainConfig``) describes;
+    the ``fixed`` sampler steps by the student's depth-bin step, as the authors' code does."""
+    t = cfg.train if t is None else t
+    return RenderedDistillation(cfg.grid.build(), num_rays=t.num_rays, sampler=t.sampler, density_mode=t.density,
+                                lambda_rdc=t.lambda_rdc, lambda_sad=t.lambda_sad, lambda_kl=t.lambda_kl,
+                                lambda_silog=t.lambda_silog, rdc_variant=t.rdc_variant,
                                 rdc_temperature=t.rdc_temperature, kl_reduction=t.kl_reduction,
-                                ray_balance=t.ray_balance)
+                                ray_balance=t.ray_balance, fixed_stepsize=cfg.student.depth_step,
+                                lambda_render_depth=t.lambda_render_depth, lambda_render_sem=t.lambda_render_sem)
+
+
+def rendered_losses(distill: RenderedDistillation, cfg: ModelConfig, batch: dict, teacher_logits: Tensor | None,
+                    student_logits: Tensor, generator: torch.Generator) -> dict[str, Tensor]:
+    """``distill``'s losses on a batch: rays among the LiDAR pixels when ``[train] ray_pixels = "lidar"``,
+    and the LiDAR depth/class targets when the render supervision is on (:func:`lidar_pixel_maps`)."""
+    t, s = cfg.train, cfg.student
+    lidar_depth = lidar_class = mask = None
+    if t.ray_pixels == "lidar" or distill.lambda_render_depth > 0 or distill.lambda_render_sem > 0:
+        lidar_depth, lidar_class = lidar_pixel_maps(batch, (s.depth_min, s.depth_max))
+        mask = lidar_depth > 0 if t.ray_pixels == "lidar" else None
+    return distill(teacher_logits, student_logits, batch["K"], batch["cam2ego"], tuple(batch["images"].shape[-2:]),
+                   batch["img_aug"], batch["bda"], segments=batch.get("segments"), pixel_mask=mask,
+                   generator=generator, lidar_depth=lidar_depth, lidar_class=lidar_class)
 
 
 def oracle_logits(labels: Tensor, num_classes: int, margin: float = 10.0) -> Tensor:

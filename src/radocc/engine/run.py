@@ -238,10 +238,19 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
     sampler = StepSampler(len(ds), t.seed, t.batch_size, t.max_steps, start)
     loader = DataLoader(ds, batch_size=t.batch_size, sampler=sampler, num_workers=t.workers, collate_fn=collate,
                         persistent_workers=t.workers > 0, drop_last=True)
+    extra = []
+    if t.ema_decay > 0:
+        if not t.ema_decay < 1:
+            raise ValueError(f"[train] ema_decay must be in [0, 1), got {t.ema_decay}")
+        from lightning.pytorch.callbacks import EMAWeightAveraging
+
+        # the checkpoints' state_dict holds the averaged weights (what evaluation loads), the raw ones
+        # ride along for --resume (Lightning's WeightAveraging)
+        extra.append(EMAWeightAveraging(decay=t.ema_decay))
     ckpt_cb = ModelCheckpoint(dirpath=out, filename="last", save_last=False, every_n_train_steps=max(1, min(t.checkpoint_every, t.max_steps)),
                               save_top_k=1, enable_version_counter=False)
     trainer = L.Trainer(max_steps=t.max_steps, accelerator="auto", devices=devices, num_nodes=num_nodes,
-                        strategy="ddp" if devices > 1 or num_nodes > 1 else "auto", gradient_clip_val=t.grad_clip, callbacks=[ckpt_cb, *(callbacks or [])],
+                        strategy="ddp" if devices > 1 or num_nodes > 1 else "auto", gradient_clip_val=t.grad_clip, callbacks=[ckpt_cb, *extra, *(callbacks or [])],
                         logger=[CSVLogger(out, name="logs"), TensorBoardLogger(out, name="tb")], enable_progress_bar=progress,
                         log_every_n_steps=max(1, min(10, t.max_steps // 2)), enable_model_summary=False, num_sanity_val_steps=0, deterministic=False,
                         plugins=[_atomic_checkpoint_io()], use_distributed_sampler=False, max_epochs=-1)

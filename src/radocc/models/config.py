@@ -130,14 +130,28 @@ class TrainConfig:
     max_bad_steps: int = 10
     """Stop the run after this many steps with a non-finite loss (each one is skipped and logged)."""
     num_rays: int = 4096
-    """Rays per distillation step."""
+    """Rays per distillation step, drawn among the pixels ``ray_pixels`` allows; 0 = every such pixel
+    (the authors' recipe: every pixel with a LiDAR return)."""
+    ray_pixels: str = "all"
+    """Pixels rays are drawn from: ``all`` (the paper's text: any pixel, sky included) or ``lidar``
+    (the authors' code: only pixels where a keyframe LiDAR return projects at 1-45 m z-depth, in the
+    augmented image, through the same ``img_aug`` / ``bda`` as the rays)."""
+    sampler: str = "voxel"
+    """Samples of the rendered rays: ``voxel`` (exact traversal), ``uniform`` (Alg. 1, 0.2 m midpoints
+    inside the box) or ``fixed`` (the authors' code: the same N samples on every ray, at z-depth steps
+    of 0.5 voxel, out-of-box samples kept at weight 0; N from the grid)."""
+    density: str = "prob"
+    """Density from the logits for rendering: ``prob`` (sigma = -ln p_free / voxel, DESIGN.md's
+    default) or ``softplus`` (sigma = softplus(-logit_free), the authors' code)."""
     lambda_rdc: float = 100.0
     """RDC weight (0 = off)."""
     rdc_variant: str = "kl"
-    """``kl`` (DESIGN.md: KL over (w_1..w_N, T_{N+1})) or ``authors_softmax`` (softmax of the raw
-    weights / ``rdc_temperature`` over each ray's samples, no escaped mass, as the authors' code)."""
+    """``kl`` (the paper: KL over (w_1..w_N, T_{N+1}), DESIGN.md), ``authors`` (the authors' code:
+    tempered softmax of the render weights over the ray's samples, mean over bins, times T^2; use it
+    with ``sampler = "fixed"``) or ``softmax`` (tempered softmax over the samples a ray has, no T^2;
+    formerly ``authors_softmax``)."""
     rdc_temperature: float = 1.0
-    """Temperature of the ``authors_softmax`` variant."""
+    """Temperature T of the ``authors`` and ``softmax`` RDC variants (> 0; the authors' default: 10)."""
     kl_reduction: str = "ray"
     """``ray``: RDC and rendered-semantics KL are each ray's KL averaged over rays (DESIGN.md);
     ``bin``: each ray's KL is also divided by its number of bins (N + 1 samples, C classes), the
@@ -154,11 +168,30 @@ class TrainConfig:
     lambda_kl: float = 10.0
     """Rendered-semantics KL weight (0 = off)."""
     lambda_prob_kd: float = 0.0
-    """Hinton KD on voxel probabilities (baseline distiller)."""
+    """Hinton KD on voxel probabilities (baseline distiller); the authors' Swin-B recipe's
+    occupancy-logit KD with ``prob_kd_temperature = 10``, ``prob_kd_axis = "x"``, ``prob_kd_reduction = "mean"``."""
+    prob_kd_temperature: float = 1.0
+    """T of the probability KD (> 0); the loss is multiplied by T^2."""
+    prob_kd_axis: str = "class"
+    """Axis of the softmax: ``class`` (Hinton, DESIGN.md) or ``x``: along the grid's x axis, which is
+    what the authors' code computes (mmdet's KD loss softmaxes dim 1 of (B, X, Y, Z, C) logits); their bug."""
+    prob_kd_reduction: str = "sum"
+    """Over the softmax axis: ``sum`` (the KL) or ``mean`` (mmdet's ``.mean(1)``), then the mean over the rest."""
     lambda_feature_kd: float = 0.0
     """Feature MSE (baseline distiller)."""
     lambda_silog: float = 0.0
     """RDC(-): SILog on rendered depth."""
+    lambda_render_depth: float = 0.0
+    """The student's own rendering supervision (RenderOcc-style; the authors' ``use_nerf_loss``, weight 0.5
+    in some R50 configs): SILog between the student's rendered z-depth and the LiDAR z-depth on the
+    rendered rays whose pixel has a return. 0 = off (the paper)."""
+    lambda_render_sem: float = 0.0
+    """CE of the student's rendered semantics against the class of the LiDAR return in the ray's pixel
+    (lidarseg 1..16; 'others' and pixels without a return ignored). 0 = off."""
+    ema_decay: float = 0.0
+    """Exponential moving average of the weights (Lightning's ``EMAWeightAveraging``), evaluated and
+    saved in place of the raw weights; 0 = off. The authors use MEGVII's EMA (0.999 over ~21k
+    iterations); a 400-step run needs a shorter memory (e.g. 0.95) to average the same share of the run."""
     lambda_depth: float = 0.0
     """The student's depth supervision from LiDAR (BEVDet/BEVDepth): binary cross-entropy between each
     feature pixel's depth distribution and the one-hot bin of the nearest keyframe point projected
@@ -176,6 +209,9 @@ class ModelConfig:
 
     name: str = "custom"
     """Preset name."""
+    recipe: str = ""
+    """The distillation recipe whose [train] table the preset starts from (``configs/recipes/<name>.toml``:
+    ``paper``, ``authors_r50``, ``authors_swinb``); "" = none. The preset's own [train] fields win."""
     grid: GridConfig = field(default_factory=GridConfig)
     student: StudentConfig = field(default_factory=StudentConfig)
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
@@ -213,8 +249,42 @@ def _build(cls, data: dict, where: str):
     return cls(**kwargs)
 
 
+RECIPES_DIR = Path(__file__).resolve().parents[3] / "configs" / "recipes"
+
+
+def recipe_names() -> list[str]:
+    """The recipes in ``configs/recipes/``."""
+    return sorted(p.stem for p in RECIPES_DIR.glob("*.toml"))
+
+
+def load_recipe(name: str) -> dict:
+    """The [train] overrides of recipe ``name`` (``configs/recipes/<name>.toml``), checked against
+    TrainConfig's fields; an unknown recipe or field is refused with the allowed names."""
+    path = RECIPES_DIR / f"{name}.toml"
+    if not name or not path.exists():
+        raise ValueError(f"unknown recipe {name!r}; known: {recipe_names()}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML ({err})") from err
+    extra = sorted(set(data) - {"train"})
+    if extra:
+        raise ValueError(f"{path}: a recipe holds only a [train] table, got {extra}")
+    train = dict(data.get("train", {}))
+    _build(TrainConfig, train, f"{path}.train")  # refuses unknown or mistyped fields
+    return train
+
+
+def apply_recipe(cfg: ModelConfig, name: str) -> ModelConfig:
+    """``cfg`` with recipe ``name``'s [train] fields set (they win over the preset's)."""
+    train = dataclasses.asdict(cfg.train)
+    train.update(load_recipe(name))
+    return dataclasses.replace(cfg, recipe=name, train=_build(TrainConfig, train, f"recipe {name}"))
+
+
 def load_config(path: str | Path) -> ModelConfig:
-    """Read a TOML preset; unknown or mistyped fields are refused with the field named."""
+    """Read a TOML preset; unknown or mistyped fields are refused with the field named. A top-level
+    ``recipe = "<name>"`` starts [train] from that recipe (the preset's own [train] fields win)."""
     path = Path(path)
     if not path.exists():
         builtin = Path(__file__).resolve().parents[3] / "configs" / f"{path.name}.toml"
@@ -226,4 +296,8 @@ def load_config(path: str | Path) -> ModelConfig:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"{path}: not valid TOML ({err})") from err
+    if data.get("recipe"):
+        if not isinstance(data["recipe"], str):
+            raise ValueError(f"{path}.recipe: expected a recipe name, got {data['recipe']!r}")
+        data = dict(data, train={**load_recipe(data["recipe"]), **data.get("train", {})})
     return _build(ModelConfig, data, str(path))
