@@ -6,7 +6,13 @@ student (configs/tiny.toml: ResNet-18, 6 x 64 x 176 images, LSS into a 100 x 100
 decoder) on one sample, cross-entropy. ``--stand-in`` times the earlier stand-in model instead.
 Same process; the ratio is distill / step.
 
-    python benchmarks/distill.py [--rays 4096 16384 67584] [--json out.json]
+``--recipe authors_r50`` (with ``--index`` of a synthetic world, e.g. ``outputs/demo/world/index.json``)
+adds the authors' recipe on one real training sample: rays at every pixel with a LiDAR return (their
+count is printed), the fixed sampler, softplus density, the authors' RDC and the semantic KL; and the
+full distillation training step (the frozen teacher's forward, the student's step and the
+distillation call) against the student's step, the ratio the paper reports as 1.52x (supp. Table 1).
+
+    python benchmarks/distill.py [--rays 4096 16384 67584] [--recipe authors_r50 --index I] [--json out.json]
 """
 from __future__ import annotations
 
@@ -81,6 +87,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     ap.add_argument("--stand-in", action="store_true", help="time the stand-in student, not configs/tiny.toml")
+    ap.add_argument("--recipe", default=None, help="also time this recipe (configs/recipes/) on a real sample")
+    ap.add_argument("--index", default=None, help="index of the world the --recipe sample comes from")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -131,7 +139,67 @@ def main(argv=None):
         print(f"  {n:7d} {t_total:10.3f} {t_total / t_step:13.1%}")
     doc = {"benchmark": "distill", "grid": GRID.shape, "image": [H, W], "student_step_seconds": t_step,
            "student": name, "results": rows}
+    if args.recipe:
+        if args.stand_in or not args.index:
+            raise SystemExit("--recipe needs the tiny student (no --stand-in) and --index")
+        doc["recipe"] = recipe_rows(args, student, opt)
     report(doc, args.json)
+
+
+def recipe_rows(args, student, opt) -> dict:
+    """The recipe's distillation call and full distillation step on the first training sample."""
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.engine.module import camera_inputs, lidar_pixel_maps, rendered_distillation, rendered_losses
+    from radocc.engine.run import data_config
+    from radocc.models import FusionTeacher, load_config
+    from radocc.models.config import apply_recipe
+
+    cfg = apply_recipe(load_config(str(Path(__file__).resolve().parents[1] / "configs" / "tiny.toml")), args.recipe)
+    batch = collate([OccDataset(args.index, "train", data_config(cfg, "distill", segments=cfg.train.lambda_sad > 0),
+                                train=True, seed=0)[(0, 0)]])
+    rays = int((lidar_pixel_maps(batch, (cfg.student.depth_min, cfg.student.depth_max))[0] > 0).sum())
+    rd = rendered_distillation(cfg)
+    rd.keep_renders = True
+    teacher = FusionTeacher(cfg).eval()
+    target = batch["semantics"]
+
+    with torch.no_grad():
+        t_logits = teacher(batch["points"], **camera_inputs(batch))["logits"]
+
+    def distill_only():
+        logits = student(**camera_inputs(batch))["logits"].detach().requires_grad_()
+        sum(rendered_losses(rd, cfg, batch, t_logits, logits, torch.Generator().manual_seed(0)).values()).backward()
+
+    def student_only():
+        opt.zero_grad()
+        F.cross_entropy(student(**camera_inputs(batch))["logits"], target).backward()
+        opt.step()
+
+    def full_step():
+        opt.zero_grad()
+        with torch.no_grad():
+            tl = teacher(batch["points"], **camera_inputs(batch))["logits"]
+        logits = student(**camera_inputs(batch))["logits"]
+        losses = rendered_losses(rd, cfg, batch, tl, logits, torch.Generator().manual_seed(0))
+        (F.cross_entropy(logits, target) + sum(losses.values())).backward()
+        opt.step()
+
+    student_only()
+    full_step()
+    t_student = timed(student_only, args.repeats)
+    t_fwd = timed(lambda: student(**camera_inputs(batch)), args.repeats)
+    t_call = timed(distill_only, args.repeats) - t_fwd
+    t_full = timed(full_step, args.repeats)
+    with torch.no_grad():
+        t_teacher = timed(lambda: teacher(batch["points"], **camera_inputs(batch)), args.repeats)
+    row = {"recipe": args.recipe, "lidar_rays": rays, "samples_per_ray": int(rd.last.student.samples.ray_counts[0]),
+           "student_step_seconds": t_student, "distill_call_seconds": t_call,
+           "teacher_forward_seconds": t_teacher, "full_step_seconds": t_full,
+           "call_ratio_to_student_step": t_call / t_student, "full_step_ratio": t_full / t_student}
+    print(f"\n{args.recipe} on a real sample: {rays} LiDAR-pixel rays; student step {t_student:.3f} s, "
+          f"distillation call {t_call:.3f} s ({t_call / t_student:.1%}), teacher forward {t_teacher:.3f} s, "
+          f"full distillation step {t_full:.3f} s = {t_full / t_student:.2f}x the student step")
+    return row
 
 
 if __name__ == "__main__":
