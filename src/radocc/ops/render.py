@@ -160,13 +160,42 @@ def lookup_table(values: Tensor, lookup: str) -> Tensor:
     if lookup == "voxel":
         return values.movedim(1, -1).reshape(-1, 1, c).contiguous()
     if lookup == "dual":
-        p = F.pad(values, (1, 1, 1, 1, 1, 1))
-        corners = [
-            p[:, :, dx : dx + x + 1, dy : dy + y + 1, dz : dz + z + 1]
-            for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)
-        ]
-        return torch.stack(corners, dim=-1).permute(0, 2, 3, 4, 5, 1).reshape(-1, 8, c)
+        return _DualTable.apply(values).reshape(-1, 8, c)
     raise ValueError(f"unknown lookup {lookup!r}")
+
+
+_CORNERS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+
+
+class _DualTable(torch.autograd.Function):
+    """(B, C, X, Y, Z) -> (B, X+1, Y+1, Z+1, 8, C): for each cell of the zero-padded grid's dual, its 8
+    corner voxels. Written straight into the final layout (one copy per corner; stacking and permuting
+    copied the 8 x C x cells table twice), and its backward adds the 8 corner slices into one padded
+    gradient (plain autograd made a zero-filled padded volume per corner)."""
+
+    @staticmethod
+    def forward(ctx, values):
+        b, c, x, y, z = values.shape
+        p = F.pad(values, (1, 1, 1, 1, 1, 1)).movedim(1, -1)  # (B, X+2, Y+2, Z+2, C)
+        out = values.new_empty(b, x + 1, y + 1, z + 1, 8, c)
+        for k, (dx, dy, dz) in enumerate(_CORNERS):
+            out[:, :, :, :, k] = p[:, dx : dx + x + 1, dy : dy + y + 1, dz : dz + z + 1]
+        ctx.shape = values.shape
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        b, c, x, y, z = ctx.shape
+        g = grad.new_zeros(b, x + 2, y + 2, z + 2, c)
+        for k, (dx, dy, dz) in enumerate(_CORNERS):
+            g[:, dx : dx + x + 1, dy : dy + y + 1, dz : dz + z + 1] += grad[:, :, :, :, k]
+        return g[:, 1 : x + 1, 1 : y + 1, 1 : z + 1].movedim(-1, 1)
+
+
+def _add_rows(out: Tensor, index: Tensor, rows: Tensor) -> None:
+    """``out.index_add_(0, index, rows)`` as a scatter_add_ with a stride-0 expanded index: the same sums
+    in the same order, 1.6x faster on this CPU for (32,768, 17) rows (index_add_ copies the index first)."""
+    out.scatter_add_(0, index[:, None].expand(-1, rows.shape[1]), rows)
 
 
 class _AccumulateRows(torch.autograd.Function):
@@ -177,25 +206,34 @@ class _AccumulateRows(torch.autograd.Function):
     whole and the looked-up rows are recomputed in backward instead of stored.
     """
 
-    CHUNK = 1 << 13
+    CHUNK = 1 << 15
+
+    @staticmethod
+    def chunk(k: int) -> int:
+        """Samples per chunk: 32,768 for voxel lookups (K = 1; at 80,000 rays of the renderer benchmark
+        8,192 took 4.07 s, 32,768 3.46 s, 131,072 3.76 s: fewer Python steps, still in cache), 8,192
+        (65,536 rows) for trilinear ones (K = 8)."""
+        return _AccumulateRows.CHUNK if k == 1 else _AccumulateRows.CHUNK >> 2
 
     @staticmethod
     def forward(ctx, coef, table, index, sample_rays, num_rays):
         # coef (S, K), table (N, K, C), index (S,), sample_rays (S,)
         ctx.save_for_backward(coef, table, index, sample_rays)
         n, k, c = table.shape
-        rows_table = table.reshape(n, k * c)
         out = table.new_zeros(num_rays, c)
-        step = _AccumulateRows.CHUNK
+        step = _AccumulateRows.chunk(k)
         for s0 in range(0, index.numel(), step):
             sl = slice(s0, s0 + step)
-            idx = index[sl]
-            flat = (idx[:, None] * k + torch.arange(k, device=idx.device)).reshape(-1)
-            offsets = torch.arange(0, flat.numel(), k, device=idx.device)
-            per_sample = F.embedding_bag(
-                flat, table.view(n * k, c), offsets, mode="sum", per_sample_weights=coef[sl].reshape(-1)
-            )
-            out.index_add_(0, sample_rays[sl], per_sample)
+            idx, rays = index[sl], sample_rays[sl]
+            flat = (idx[:, None] * k + torch.arange(k, device=idx.device)).reshape(-1) if k > 1 else idx
+            # one bag per ray (samples are stored ray after ray), so embedding_bag sums each ray's rows
+            # itself; only the chunk's few per-ray sums are then added into out
+            new = torch.ones_like(rays, dtype=torch.bool)
+            new[1:] = rays[1:] != rays[:-1]
+            starts = torch.nonzero(new).squeeze(1)
+            per_ray = F.embedding_bag(flat, table.view(n * k, c), starts * k, mode="sum",
+                                      per_sample_weights=coef[sl].reshape(-1))
+            _add_rows(out, rays[starts], per_ray)
         return out
 
     @staticmethod
@@ -207,15 +245,16 @@ class _AccumulateRows(torch.autograd.Function):
         grad_table = table.new_zeros(n, k * c) if need_table else None
         rows_table = table.reshape(n, k * c)
         grad_out = grad_out.contiguous()
-        for s0 in range(0, index.numel(), _AccumulateRows.CHUNK):
-            sl = slice(s0, s0 + _AccumulateRows.CHUNK)
+        step = _AccumulateRows.chunk(k)
+        for s0 in range(0, index.numel(), step):
+            sl = slice(s0, s0 + step)
             idx = index[sl]
             g = torch.index_select(grad_out, 0, sample_rays[sl])  # (s, C)
             if need_coef:
                 rows = torch.index_select(rows_table, 0, idx).view(-1, k, c)
                 grad_coef[sl] = torch.bmm(rows, g.unsqueeze(-1)).squeeze(-1)
             if need_table:
-                grad_table.index_add_(0, idx, (coef[sl].unsqueeze(-1) * g.unsqueeze(1)).reshape(-1, k * c))
+                _add_rows(grad_table, idx, (coef[sl].unsqueeze(-1) * g.unsqueeze(1)).reshape(-1, k * c))
         return grad_coef, (None if grad_table is None else grad_table.view(n, k, c)), None, None, None
 
 
@@ -261,6 +300,111 @@ def _interval_expectation(tau: Tensor) -> Tensor:
     return torch.where(small, tau * (0.5 - tau / 3.0), h)
 
 
+def _expectation_terms(tau: Tensor, e: Tensor, alpha: Tensor, grad: bool) -> tuple[Tensor, Tensor | None]:
+    """h(tau) of :func:`_interval_expectation` and (``grad``) h'(tau) = e^-tau - h / tau, from
+    e = e^-tau and alpha = 1 - e^-tau, with few temporaries; near 0, h ~ x/2 - x^2/3, h' ~ 1/2 - 2x/3."""
+    small = tau < 1e-4
+    x = tau.masked_fill(small, 1.0)
+    h = torch.div(alpha, x).sub_(e)
+    h = torch.where(small, tau * (0.5 - tau / 3.0), h)
+    if not grad:
+        return h, None
+    hp = torch.div(h, x).neg_().add_(e)
+    return h, torch.where(small, 0.5 - tau * (2.0 / 3.0), hp)
+
+
+class _Composite(torch.autograd.Function):
+    """Weights, transmittance, escaped mass and depth of packed samples in one pass, with an analytic
+    backward that recomputes the exclusive sums instead of keeping the ~15 intermediate (S,) tensors
+    plain autograd holds (the reference is :func:`render_weight_from_density` plus the depth sum in
+    :func:`render_samples`, which the tests compare it with, values and gradients).
+
+    For a ray with optical depths tau_i, T_i = exp(-sum_{j<i} tau_j), a_i = 1 - e^-tau_i, w_i = T_i a_i,
+    depth = sum_i T_i b_i with b_i = a_i t0_i + delta_i h(tau_i) (exact intervals) or a_i t_i (points).
+    With the upstream gradients, L = sum_i T_i (g_w a_i + g_T + g_D b_i) + g_esc T_{N+1}, so
+    dL/dtau_k = T_k (g_w a'_k + g_D b'_k) - sum_{i>k} T_i (g_w a_i + g_T + g_D b_i) - g_esc T_{N+1}:
+    one reversed per-ray sum, taken as a float64 cumulative sum minus its value at the ray's end.
+    The cut-offs of the reference (T = 0 below e^-60, w = 0 below 1e-30) are kept, gradients included.
+    """
+
+    @staticmethod
+    def forward(ctx, sigmas, delta, t_depth, ray_indices, ray_offsets, ray_counts, num_rays, exact):
+        n = sigmas.numel()
+        tau = sigmas * delta
+        inclusive = torch.cumsum(tau, 0, dtype=torch.float64)
+        first = ray_offsets.clamp(max=n - 1)
+        last = (ray_offsets + ray_counts - 1).clamp(min=0, max=n - 1)
+        ray_base = torch.index_select(inclusive, 0, first) - torch.index_select(tau, 0, first)  # (R,) float64
+        total = torch.where(ray_counts > 0, torch.index_select(inclusive, 0, last) - ray_base, torch.zeros_like(ray_base))
+        exclusive = inclusive.sub_(tau).sub_(torch.index_select(ray_base, 0, ray_indices))  # in place, float64
+        cut = exclusive > 60.0
+        trans = exclusive.neg_().exp_().to(tau.dtype).masked_fill_(cut, 0.0)
+        del exclusive, cut
+        alpha = -torch.expm1(-tau)
+        weights = trans * alpha
+        weights.masked_fill_(~(weights > 1e-30), 0.0)
+        escaped = torch.exp(-total).to(tau.dtype)
+        if exact:
+            h, _ = _expectation_terms(tau, torch.exp(-tau), alpha, grad=False)
+            b = alpha.mul_(t_depth).add_(h.mul_(delta))
+            del h
+        else:
+            b = alpha.mul_(t_depth)
+        depth = tau.new_zeros(num_rays).index_add_(0, ray_indices, b.mul_(trans))
+        ctx.save_for_backward(tau, delta, t_depth, trans, weights, escaped, ray_indices, ray_offsets, ray_counts)
+        ctx.exact = exact
+        return weights, trans, escaped, depth
+
+    @staticmethod
+    def backward(ctx, g_w, g_t, g_esc, g_d):
+        tau, delta, t_depth, trans, weights, escaped, ray_indices, ray_offsets, ray_counts = ctx.saved_tensors
+        n = tau.numel()
+        e = torch.exp(-tau)
+        alpha = -torch.expm1(-tau)
+        q = torch.zeros_like(tau)  # each sample's value times its upstream gradient, before the factor T_i
+        g_tau = torch.zeros_like(tau)  # the local part: dL/dtau_k through sample k itself, before T_k
+        if g_w is not None:
+            g_w = g_w.masked_fill(~(weights > 0), 0.0)
+            q.addcmul_(g_w, alpha)
+            g_tau.addcmul_(g_w, e)
+        if g_t is not None:
+            q.add_(g_t)
+        if g_d is not None:
+            g_d_s = torch.index_select(g_d, 0, ray_indices)
+            if ctx.exact:
+                h, hp = _expectation_terms(tau, e, alpha, grad=True)
+                q.addcmul_(g_d_s, alpha.mul_(t_depth).add_(h.mul_(delta)))
+                g_tau.addcmul_(g_d_s, hp.mul_(delta).addcmul_(e, t_depth))
+                del h, hp
+            else:
+                q.addcmul_(g_d_s, alpha.mul_(t_depth))
+                g_tau.addcmul_(g_d_s, e.mul(t_depth))
+        q.mul_(trans)
+        g_tau.mul_(trans)
+        inclusive = torch.cumsum(q, 0, dtype=torch.float64)
+        del q
+        last = (ray_offsets + ray_counts - 1).clamp(min=0, max=n - 1)
+        end = torch.index_select(torch.index_select(inclusive, 0, last), 0, ray_indices)
+        g_tau.sub_(end.sub_(inclusive).to(tau.dtype))  # minus sum_{i>k} of the ray's values
+        del inclusive, end
+        if g_esc is not None:
+            g_tau.sub_(torch.index_select(g_esc * escaped, 0, ray_indices))
+        return g_tau.mul_(delta), None, None, None, None, None, None, None
+
+
+def composite(sigmas: Tensor, samples: RaySamples, t_starts: Tensor, t_ends: Tensor
+              ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(weights, transmittance, escaped, depth) of packed samples: :func:`render_weight_from_density`
+    and the depth sum of :func:`render_samples` fused (same values; an analytic backward)."""
+    delta = t_ends - t_starts
+    t_depth = t_starts if samples.exact else samples.t_points.to(sigmas.dtype)
+    if sigmas.numel() == 0:
+        r = samples.num_rays
+        return sigmas, torch.ones_like(sigmas), sigmas.new_ones(r), sigmas.new_zeros(r)
+    return _Composite.apply(sigmas, delta, t_depth, samples.ray_indices, samples.ray_offsets, samples.ray_counts,
+                            samples.num_rays, samples.exact)
+
+
 def render_samples(
     density: Tensor,
     semantics: Tensor | None,
@@ -279,20 +423,9 @@ def render_samples(
             ``T_cut * max|s|``. Depth, weights and escaped mass always use every sample.
     """
     sigmas = sample_density(density, samples)
-    r = samples.num_rays
     t_starts = samples.t_starts.to(density.dtype)
     t_ends = samples.t_ends.to(density.dtype)
-    weights, trans, escaped = render_weight_from_density(
-        t_starts, t_ends, sigmas, samples.ray_indices, r, samples.ray_offsets, samples.ray_counts
-    )
-    if samples.exact:
-        delta = t_ends - t_starts
-        contrib = weights * t_starts + trans * delta * _interval_expectation(sigmas * delta)
-    else:
-        contrib = weights * samples.t_points.to(density.dtype)
-    depth = torch.zeros(r, device=density.device, dtype=density.dtype).index_add(
-        0, samples.ray_indices, contrib
-    )
+    weights, trans, escaped, depth = composite(sigmas, samples, t_starts, t_ends)
     sem = None
     if semantics is not None:
         if early_stop_eps > 0:

@@ -254,7 +254,8 @@ def traverse_voxels(
     dev, dt = rays.origins.device, rays.origins.dtype
     lo = grid.lower_tensor(dev, dt)
     vs = grid.size_tensor(dev, dt)
-    starts, ends, rids = [], [], []
+    nxyz = torch.tensor(grid.shape, device=dev)
+    starts, ends, rids, flats = [], [], [], []
     for c0 in range(0, len(rays), chunk):
         o = rays.origins[c0 : c0 + chunk]
         d = rays.directions[c0 : c0 + chunk]
@@ -265,40 +266,57 @@ def traverse_voxels(
         c_out = (o + t_far[:, None] * d - lo) / vs
         cand = [t_near[:, None], t_far[:, None]]
         for a in range(3):
-            # Face planes strictly between entry and exit, walked in the ray's direction.
+            # Face planes strictly between entry and exit, walked in the ray's direction. Crossing j of a
+            # padded row lies beyond the exit for j >= n, so the clamp below makes it (and the crossings
+            # of an axis the ray does not move along) a zero-length interval, dropped with the others.
             pos, neg = d[:, a] > 0, d[:, a] < 0
             first = torch.where(pos, torch.floor(c_in[:, a]) + 1, torch.ceil(c_in[:, a]) - 1)
             last = torch.where(pos, torch.ceil(c_out[:, a]) - 1, torch.floor(c_out[:, a]) + 1)
             n = torch.where(pos, last - first + 1, first - last + 1)
-            n = torch.where((pos | neg) & hit, n.clamp(min=0), torch.zeros_like(n)).long()
+            n = torch.where((pos | neg) & hit, n, torch.zeros_like(n))
             width = int(n.max().item()) if n.numel() else 0
-            if width == 0:
+            if width <= 0:
                 continue
             j = torch.arange(width, device=dev, dtype=dt)
             step = torch.where(pos, 1.0, -1.0).to(dt)
             k = first[:, None] + j[None, :] * step[:, None]
             da = torch.where(d[:, a] == 0, torch.ones_like(d[:, a]), d[:, a])
             t = (lo[a] + k * vs[a] - o[:, a : a + 1]) / da[:, None]
-            cand.append(torch.where(j[None, :] < n[:, None], t, torch.full_like(t, torch.inf)))
+            if not bool((pos | neg).all()):
+                t = torch.where((pos | neg)[:, None], t, torch.full_like(t, torch.inf))
+            cand.append(t)
+            del k, t
         tc = torch.cat(cand, dim=1)
-        tc = torch.where((tc >= t_near[:, None]) & (tc <= t_far[:, None]), tc, torch.full_like(tc, torch.inf))
-        tc, _ = torch.sort(tc, dim=1)
-        s, e = tc[:, :-1], tc[:, 1:]
-        valid = torch.isfinite(e) & (e > s)
-        r = torch.arange(c0, c0 + o.shape[0], device=dev)[:, None].expand_as(s)
-        starts.append(s[valid])
-        ends.append(e[valid])
-        rids.append(r[valid])
+        del cand
+        tc = torch.clamp_(torch.clamp_(tc, min=t_near[:, None]), max=t_far[:, None])
+        tc = torch.sort(tc, dim=1).values
+        w = tc.shape[1]
+        q = torch.nonzero((tc[:, 1:] > tc[:, :-1]).reshape(-1)).squeeze(1)  # over (R, W - 1): interval j of ray r
+        r = torch.div(q, w - 1, rounding_mode="floor")
+        flat_tc = tc.view(-1)
+        p = q + r  # position of the interval's start in (R, W)
+        t0, t1 = torch.index_select(flat_tc, 0, p), torch.index_select(flat_tc, 0, p + 1)
+        del tc, flat_tc, q, p
+        # the voxel of each interval: the one holding its midpoint (per axis, so no (S, 3) int64 array)
+        tm = 0.5 * (t0 + t1)
+        od = torch.index_select(torch.cat([o, d], dim=1), 0, r)  # (S, 6): each sample's ray
+        fl = torch.zeros_like(r)
+        for a in range(3):
+            ca = torch.floor((od[:, a] + tm * od[:, 3 + a] - lo[a]) / vs[a]).long().clamp_(0, int(nxyz[a]) - 1)
+            fl = fl * int(nxyz[a]) + ca
+        del od
+        starts.append(t0)
+        ends.append(t1)
+        rids.append(r + c0)
+        flats.append(fl)
     t_starts = torch.cat(starts) if starts else torch.zeros(0, device=dev, dtype=dt)
     t_ends = torch.cat(ends) if ends else torch.zeros(0, device=dev, dtype=dt)
     ray_indices = torch.cat(rids) if rids else torch.zeros(0, device=dev, dtype=torch.long)
+    flat = torch.cat(flats) if flats else torch.zeros(0, device=dev, dtype=torch.long)
+    del starts, ends, rids, flats
     counts = torch.bincount(ray_indices, minlength=len(rays))
     offsets = torch.cumsum(counts, 0) - counts
     t_points = 0.5 * (t_starts + t_ends)
-    mid = torch.index_select(rays.origins, 0, ray_indices) + t_points[:, None] * torch.index_select(
-        rays.directions, 0, ray_indices
-    )
-    vi, _ = grid.voxel_index(mid)
-    index = grid.flat_index(vi) + torch.index_select(rays.batch, 0, ray_indices) * grid.num_voxels
+    index = flat.add_(torch.index_select(rays.batch, 0, ray_indices) * grid.num_voxels)
     coef = torch.ones_like(t_starts)[:, None]
     return RaySamples(ray_indices, t_starts, t_ends, t_points, index, coef, "voxel", offsets, counts, True)
