@@ -242,6 +242,52 @@ def test_fast_accumulation_matches_plain_autograd_reference(sampler):
     assert torch.allclose(gw, rw) and torch.allclose(gs, rs)
 
 
+@pytest.mark.parametrize("sampler", ["voxel", "uniform", "fixed"])
+def test_fused_compositing_equals_the_plain_autograd_reference(sampler):
+    """composite() (one pass, analytic backward) against render_weight_from_density plus the depth sum
+    written with plain autograd: values, gradients of every output, and a float64 gradcheck."""
+    from radocc.ops.render import _interval_expectation, composite
+
+    grid, _, _, rays = _tiny_problem(5)
+    samples = make_samples(rays, grid, sampler, step_size=0.1, depth_scale=torch.ones(len(rays), dtype=torch.float64))
+    g = torch.Generator().manual_seed(1)
+    sig = (torch.rand(samples.num_samples, generator=g, dtype=torch.float64) * 4).requires_grad_()
+    sig.data[::7] = 1e-6  # nearly free samples: tau < 1e-4 takes the small-tau branches of h and h'
+    # (at exactly tau = 0 the weight is cut to 0 and the reference's depth gradient loses the term
+    # through it; the fused backward keeps that term, the exact derivative, so they differ there only)
+    t0, t1 = samples.t_starts.double(), samples.t_ends.double()
+
+    def reference(sigmas):
+        w, T, esc = render_weight_from_density(t0, t1, sigmas, samples.ray_indices, samples.num_rays,
+                                               samples.ray_offsets, samples.ray_counts)
+        c = (w * t0 + T * (t1 - t0) * _interval_expectation(sigmas * (t1 - t0)) if samples.exact
+             else w * samples.t_points.double())
+        return w, T, esc, torch.zeros(samples.num_rays, dtype=torch.float64).index_add(0, samples.ray_indices, c)
+
+    fused, ref = composite(sig, samples, t0, t1), reference(sig)
+    for a, b in zip(fused, ref):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
+    ups = [torch.randn(x.shape, generator=g, dtype=torch.float64) for x in ref]
+    (ga,) = torch.autograd.grad(sum((x * u).sum() for x, u in zip(fused, ups)), sig)
+    (gb,) = torch.autograd.grad(sum((x * u).sum() for x, u in zip(ref, ups)), sig)
+    torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda x: composite(x, samples, t0, t1), (sig,))
+
+
+def test_dual_table_equals_stacked_corner_slices_and_its_gradient():
+    from radocc.ops.render import lookup_table
+
+    v = torch.randn(2, 3, 4, 5, 3, dtype=torch.float64, requires_grad=True)
+    p = F.pad(v, (1, 1, 1, 1, 1, 1))
+    corners = [p[:, :, dx : dx + 5, dy : dy + 6, dz : dz + 4] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+    ref = torch.stack(corners, dim=-1).permute(0, 2, 3, 4, 5, 1).reshape(-1, 8, 3)
+    out = lookup_table(v, "dual")
+    torch.testing.assert_close(out, ref, rtol=0, atol=0)
+    up = torch.randn_like(ref)
+    torch.testing.assert_close(torch.autograd.grad((out * up).sum(), v)[0], torch.autograd.grad((ref * up).sum(), v)[0])
+    assert torch.autograd.gradcheck(lambda t: lookup_table(t, "dual"), (v,))
+
+
 def test_early_stop_error_is_bounded():
     torch.manual_seed(4)
     grid = VoxelGrid.from_shape((20, 20, 4), (-5, -5, -1), 0.5)
