@@ -17,7 +17,7 @@ install: $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(VENV)/bin/radocc demo --out outputs/demo
 
-# The renderer benchmark (about 3 minutes, 6 GB for the naive baseline).
+# The renderer benchmark (about 4 minutes on a 2-core CPU, 6 GB for the naive baseline).
 bench: $(VENV)/.installed
 	$(PY) benchmarks/render.py --json benchmarks/results/render.json
 
