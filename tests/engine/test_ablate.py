@@ -167,3 +167,25 @@ def test_epoch_variant_that_skips_bad_samples_is_cached_at_the_length_it_trained
     assert torch.load(ckpt, map_location="cpu", weights_only=True)["global_step"] == n_train - 1
     # before, the rerun compared n_train - 1 steps with the full split's n_train and trained it again
     assert run(args) == 0 and "base_e1 seed 0: cached" in capsys.readouterr().out
+
+
+def test_pretrain_variants_share_one_pretraining_per_backbone(tmp_path):
+    from radocc.commands.ablate import variant_config, with_pretrain
+    from radocc.models import load_config
+
+    base = load_config("tiny")
+    variants, groups = load_variants(VARIANTS)
+    a = variant_config(base, with_pretrain(variants["baseline_pt"], base, tmp_path), 0, 5, tmp_path)
+    b = variant_config(base, with_pretrain(variants["baseline_pt_lift4_depth"], base, tmp_path), 0, 5, tmp_path)
+    assert a.student.pretrained == b.student.pretrained  # the lift and the depth loss do not change the backbone's task
+    assert Path(a.student.pretrained).parent.parent == tmp_path / "pretrain"
+    assert variant_config(base, variants["baseline"], 0, 5, tmp_path).student.pretrained is None
+    longer = with_pretrain(dict(variants["baseline_pt"], pretrain={"steps": 7}), base, tmp_path)
+    other = with_pretrain(dict(variants["baseline_pt"], student={"backbone": "resnet34"}), base, tmp_path)
+    paths = {a.student.pretrained, longer["student"]["pretrained"], other["student"]["pretrained"]}
+    assert len(paths) == 3
+    assert set(groups["pretrain"]) >= {"baseline", "baseline_pt"}
+    bad = tmp_path / "a.toml"
+    bad.write_text('[variants.x]\nstage = "baseline"\npretrain = { stpes = 3 }\n')
+    with pytest.raises(ValueError, match=r"variants.x.pretrain: unknown field\(s\) \['stpes'\]"):
+        load_variants(bad)

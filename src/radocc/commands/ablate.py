@@ -36,6 +36,14 @@ def load_variants(path: str | Path) -> tuple[dict, dict]:
                 raise ValueError(f"{path}: variant {name!r}: {err}") from err
         _build(TrainConfig, dict(v.get("train", {})), f"{path}:variants.{name}.train")
         _build(StudentConfig, dict(v.get("student", {})), f"{path}:variants.{name}.student")
+        if "pretrain" in v:
+            from radocc.models.config import PretrainConfig
+
+            if not isinstance(v["pretrain"], (bool, dict)):
+                raise ValueError(f"{path}: variant {name!r}: pretrain must be true or a table of [pretrain] fields, "
+                                 f"got {v['pretrain']!r}")
+            _build(PretrainConfig, dict(v["pretrain"]) if isinstance(v["pretrain"], dict) else {},
+                   f"{path}:variants.{name}.pretrain")
         if "init" in v:
             if v["init"] not in variants or "init" in variants[v["init"]]:
                 raise ValueError(f"{path}: variant {name!r}: init must name a variant without an init of its own, "
@@ -91,6 +99,59 @@ def with_init(variant: dict, seed: int, out: Path) -> dict:
     return dict(variant, train=dict(variant.get("train", {}), init_from=str(init_ckpt)))
 
 
+PRETRAIN_FIELDS = ("backbone", "backbone_weights", "image_size", "neck_channels", "num_classes", "depth_min", "depth_max")
+"""The [student] fields a pretraining depends on (the rest of the student does not change it)."""
+
+
+def pretrain_config(base, variant: dict):
+    """The config ``radocc pretrain`` runs for a variant with ``pretrain = true`` (the preset's
+    [pretrain] table) or ``pretrain = { ... }`` (overrides of it), and its run folder's name: a hash of
+    the student fields it depends on and the [pretrain] table, so a change pretrains anew."""
+    import hashlib
+
+    from radocc.models.config import PretrainConfig, StudentConfig, _build
+    from radocc.engine.run import _tuples_to_lists
+
+    student = _tuples_to_lists(dataclasses.asdict(base.student))
+    student.update(variant.get("student", {}))
+    student.pop("pretrained", None)
+    over = variant["pretrain"] if isinstance(variant["pretrain"], dict) else {}
+    pre = _build(PretrainConfig, {**dataclasses.asdict(base.pretrain), **over}, "variant pretrain")
+    cfg = dataclasses.replace(base, student=_build(StudentConfig, student, "variant"), pretrain=pre)
+    key = json.dumps({"student": {f: student[f] for f in PRETRAIN_FIELDS}, "pretrain": dataclasses.asdict(pre)},
+                     sort_keys=True)
+    return cfg, hashlib.sha1(key.encode()).hexdigest()[:10]
+
+
+def with_pretrain(variant: dict, base, out: Path) -> dict:
+    """The variant with ``pretrain`` resolved to [student] pretrained = OUT/pretrain/<hash>/last.ckpt."""
+    if not variant.get("pretrain"):
+        return variant
+    _, key = pretrain_config(base, variant)
+    ckpt = out / "pretrain" / key / "last.ckpt"
+    return dict(variant, student=dict(variant.get("student", {}), pretrained=str(ckpt)))
+
+
+def ensure_pretrain(base, variant: dict, world: Path, out: Path, prefix: str = "", progress: bool = True) -> Path:
+    """``radocc pretrain`` for the variant's backbone on the world's training images, unless cached."""
+    from radocc.engine.pretrain import pretrain
+
+    cfg, key = pretrain_config(base, variant)
+    ckpt = out / "pretrain" / key / "last.ckpt"
+    if _done(ckpt, cfg.pretrain.steps):
+        return ckpt
+    print(f"{prefix}pretraining the {cfg.student.backbone} backbone ({cfg.pretrain.steps} steps) in {ckpt.parent}", flush=True)
+    t0 = time.perf_counter()
+    pretrain(cfg, str(world / "index.json"), ckpt.parent, resume=ckpt.exists(), progress=progress)
+    print(f"  pretrained in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
+    return ckpt
+
+
+def resolve(variant: dict, seed: int, out: Path, base) -> dict:
+    """``init`` and ``pretrain`` of a variant resolved to checkpoint paths (nothing is trained)."""
+    return with_pretrain(with_init(variant, seed, out), base, out)
+
+
 def ensure_slic(world: Path) -> Path:
     """SLIC maps of every camera image of the world (``radocc segments``; resumable)."""
     from radocc.commands.segments import precompute
@@ -142,6 +203,10 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
         ensure_run(base, variant["init"], variants[variant["init"]], seed, steps, world, out, teacher, prefix, progress)
         variant = with_init(variant, seed, out)
         init_stamp = "|init " + teacher_stamp(Path(variant["train"]["init_from"]))
+    if variant.get("pretrain"):
+        pre = ensure_pretrain(base, variant, world, out, prefix, progress)
+        variant = with_pretrain(variant, base, out)
+        init_stamp += "|pretrain " + teacher_stamp(pre)
     cfg = variant_config(base, variant, seed, steps, world)
     if cfg.train.segments.endswith("segments-slic") and variant["stage"] == "distill":
         ensure_slic(world)
@@ -261,7 +326,7 @@ def run(args: argparse.Namespace) -> int:
         if args.cached_only:
             mp = out / "runs" / f"{name}-s{seed}" / "run.json"
             if not mp.exists() or not same_config(json.loads(mp.read_text()).get("config"),
-                                                  variant_config(base, with_init(variants[name], seed, out), seed, steps, world)):
+                                                  variant_config(base, resolve(variants[name], seed, out, base), seed, steps, world)):
                 continue
         meta = ensure_run(base, name, variants[name], seed, steps, world, out, teacher, f"[{k + 1}/{len(plan)}] ",
                           progress=not args.quiet, variants=variants)
@@ -276,7 +341,7 @@ def run(args: argparse.Namespace) -> int:
             meta = json.loads(meta_path.read_text())
             if meta.get("variant") != name or key not in meta.get("evals", {}):
                 continue
-            if not same_config(meta.get("config"), variant_config(base, with_init(variants[name], meta["seed"], out),
+            if not same_config(meta.get("config"), variant_config(base, resolve(variants[name], meta["seed"], out, base),
                                                                   meta["seed"], steps, world)):
                 continue  # a run of another preset or length: not comparable
             cost += meta.get("train_seconds", 0.0) + meta["evals"][key].get("eval_seconds", 0.0)

@@ -26,14 +26,10 @@ def data_config(cfg: ModelConfig, stage: str, segments: bool) -> DataConfig:
 
 def load_checkpoint(path: str | Path) -> tuple[ModelConfig, str, dict]:
     """Config, stage and model weights of a radocc checkpoint (loaded with weights_only=True)."""
+    from radocc.models.layers import load_checkpoint_file
+
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise ValueError(f"{path}: refused: not loadable with weights_only=True ({type(err).__name__}); "
-                         f"radocc never unpickles arbitrary objects") from err
+    ckpt = load_checkpoint_file(path)
     hp = ckpt.get("hyper_parameters", {})
     if "config" not in hp or "stage" not in hp:
         raise ValueError(f"{path}: not a radocc checkpoint (no config/stage inside)")
@@ -61,20 +57,26 @@ def build_model(cfg: ModelConfig, stage: str, state: dict | None = None, where: 
 
 def load_state(model: torch.nn.Module, state: dict, cfg: ModelConfig, stage: str, where: str) -> None:
     """Load ``state`` into ``model`` key for key and shape for shape, or raise listing the mismatches."""
-    own = model.state_dict()
-    missing = [k for k in own if k not in state]
-    unexpected = [k for k in state if k not in own]
-    shapes = [f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in own
-              if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
-    if missing or unexpected or shapes:
-        parts = []
-        for label, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
-            if items:
-                more = f" (+{len(items) - 8} more)" if len(items) > 8 else ""
-                parts.append(f"{len(items)} {label}:\n    " + "\n    ".join(items[:8]) + more)
+    from radocc.models.layers import state_mismatches
+
+    parts = state_mismatches(model.state_dict(), state)
+    if parts:
         raise ValueError(f"{where} does not fit the {stage} model of its config ({cfg.student.num_classes} classes, "
                          f"{cfg.student.backbone}):\n  " + "\n  ".join(parts))
     model.load_state_dict(state)
+
+
+def load_pretrained_parts(model: torch.nn.Module, cfg: ModelConfig, stage: str) -> None:
+    """Start the student's backbone + neck from ``[student] pretrained``, or the teacher's camera
+    branch from ``[teacher] pretrained`` (``radocc pretrain`` checkpoints); no-op when unset."""
+    from radocc.models.pretrain import load_pretrained
+
+    if stage == "teacher" and cfg.teacher.pretrained:
+        if not cfg.teacher.use_camera:
+            raise ValueError("[teacher] pretrained is set but the teacher has no camera branch (use_camera = false)")
+        load_pretrained(model.camera, cfg.teacher.pretrained, "teacher's camera branch")
+    elif stage != "teacher" and cfg.student.pretrained:
+        load_pretrained(model, cfg.student.pretrained, "student")
 
 
 def steps_for_epochs(samples: int, epochs: int, batch_size: int, world: int) -> int:
@@ -225,6 +227,7 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
             t, max_steps=steps_for_epochs(len(ds), t.epochs, t.batch_size, devices * num_nodes)))
         t = cfg.train  # the checkpoint records the resolved length
     module = OccupancyModule(cfg, stage, teacher, class_weight=class_weights(idx, cfg) if t.class_balance else None)
+    load_pretrained_parts(module.model, cfg, stage)
     if t.init_from:
         icfg, istage, istate = load_checkpoint(t.init_from)
         if (istage == "teacher") != (stage == "teacher"):

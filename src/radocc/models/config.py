@@ -31,7 +31,12 @@ class StudentConfig:
     backbone: str = "resnet50"
     """torchvision ``resnet18/34/50/101`` or timm ``swin_base_patch4_window12_384``."""
     backbone_weights: str | None = None
-    """Path to backbone weights (.pth); None = random init. Nothing is downloaded."""
+    """Path to backbone weights (.pth, e.g. torchvision's ImageNet ResNet); None = random init. Nothing
+    is downloaded."""
+    pretrained: str | None = None
+    """A ``radocc pretrain`` checkpoint whose image backbone + FPN neck the student starts from (the
+    embedded stand-in for ImageNet/nuImages pretraining); loaded when training starts, after
+    ``backbone_weights``; its backbone must match this preset's key for key and shape for shape."""
     image_size: tuple[int, int] = (256, 704)
     """Network input (H, W)."""
     neck_channels: int = 256
@@ -72,6 +77,37 @@ class TeacherConfig:
     """Channels of the SECOND-style encoder."""
     fusion_channels: int = 64
     """Channels after camera-LiDAR fusion."""
+    pretrained: str | None = None
+    """A ``radocc pretrain`` checkpoint whose backbone + neck the teacher's camera branch starts from."""
+
+
+@dataclass
+class PretrainConfig:
+    """``radocc pretrain``: the image backbone + neck trained on 2D semantic segmentation of the
+    training split's camera images (per-pixel class from the world's ``instances/`` maps, sky its own
+    class), a light head on the stride-16 neck, optionally per-pixel depth from ``depth/``."""
+
+    steps: int = 600
+    """Optimizer steps."""
+    batch_size: int = 6
+    """Camera images per step (one sample's six views at the default)."""
+    lr: float = 2e-3
+    """AdamW learning rate (cosine to 0 after ``warmup_iters``)."""
+    weight_decay: float = 1e-2
+    """AdamW weight decay."""
+    warmup_iters: int = 30
+    """Linear warm-up from 0.1 x lr."""
+    head_channels: int = 64
+    """Channels of the head's 3x3 convolution."""
+    depth_weight: float = 0.0
+    """Weight of the auxiliary depth head's loss: L1 of log z-depth at pixels with a surface within
+    the student's depth range; 0 = segmentation only."""
+    augment: bool = True
+    """The student's image augmentations (scale, crop, flip, rotation) on each drawn image."""
+    checkpoint_every: int = 100
+    """Steps between checkpoints (``--resume`` continues from the last one)."""
+    seed: int = 0
+    """Seed of the initialisation and the image order."""
 
 
 @dataclass
@@ -216,6 +252,7 @@ class ModelConfig:
     student: StudentConfig = field(default_factory=StudentConfig)
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
 
 
 def _build(cls, data: dict, where: str):
@@ -228,7 +265,8 @@ def _build(cls, data: dict, where: str):
     kwargs = {}
     for name, value in data.items():
         f = fields[name]
-        sub = {"grid": GridConfig, "student": StudentConfig, "teacher": TeacherConfig, "train": TrainConfig}.get(name) if cls is ModelConfig else None
+        sub = {"grid": GridConfig, "student": StudentConfig, "teacher": TeacherConfig, "train": TrainConfig,
+               "pretrain": PretrainConfig}.get(name) if cls is ModelConfig else None
         if sub is not None:
             kwargs[name] = _build(sub, value, f"{where}.{name}")
             continue

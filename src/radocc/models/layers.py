@@ -23,6 +23,35 @@ def load_weights(module: nn.Module, path: str | None, what: str) -> None:
         raise ValueError(f"{p}: does not fit the {what} ({len(missing)} missing keys, e.g. {missing[:3]})")
 
 
+def load_checkpoint_file(path: str | Path, missing_hint: str = "") -> dict:
+    """A checkpoint file loaded with ``weights_only=True`` (radocc never unpickles arbitrary objects);
+    a clear error if it is absent or needs unpickling."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found{missing_hint}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise ValueError(f"{path}: refused: not loadable with weights_only=True ({type(err).__name__}); "
+                         f"radocc never unpickles arbitrary objects") from err
+
+
+def state_mismatches(own: dict, state: dict, name: str = "model", limit: int = 8) -> list[str]:
+    """What keeps ``state`` from loading into a module whose state dict is ``own``: one text per kind
+    (missing, unexpected, shape mismatch), each listing up to ``limit`` keys; empty when it fits key
+    for key and shape for shape."""
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k}: checkpoint {tuple(state[k].shape)} vs {name} {tuple(own[k].shape)}" for k in own
+              if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    parts = []
+    for label, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
+        if items:
+            more = f" (+{len(items) - limit} more)" if len(items) > limit else ""
+            parts.append(f"{len(items)} {label}:\n    " + "\n    ".join(items[:limit]) + more)
+    return parts
+
+
 class ImageBackbone(nn.Module):
     """Stride-16 and stride-32 features from a torchvision ResNet or a timm Swin."""
 

@@ -1,0 +1,68 @@
+"""The image backbone + neck with a light 2D head (``radocc pretrain``), and loading its weights into
+a student or a teacher's camera branch."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from radocc.models.config import ModelConfig
+from radocc.models.layers import FPNNeck, ImageBackbone, load_checkpoint_file, state_mismatches
+
+PRETRAINED_PARTS = ("backbone", "neck")
+"""The submodules a pretraining checkpoint hands to a student (``CameraStudent.backbone`` / ``.neck``)."""
+
+
+class SegmentationNet(nn.Module):
+    """The student's ``ImageBackbone`` + ``FPNNeck`` (same names, so their weights move over key for
+    key) and a head on the stride-16 features: 3x3 conv, BN, ReLU, then 1x1 to ``num_classes`` class
+    logits (+ 1 log-depth channel when ``depth``), upsampled bilinearly to the input size.
+
+    ``forward(images (B, 3, H, W))`` -> ``{"logits": (B, num_classes, H, W)[, "log_depth": (B, H, W)]}``.
+    """
+
+    def __init__(self, cfg: ModelConfig, depth: bool = False) -> None:
+        super().__init__()
+        s, p = cfg.student, cfg.pretrain
+        self.backbone = ImageBackbone(s.backbone, s.backbone_weights, tuple(s.image_size))
+        self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
+        self.num_classes, self.depth = s.num_classes, depth
+        self.head = nn.Sequential(nn.Conv2d(s.neck_channels, p.head_channels, 3, padding=1, bias=False),
+                                  nn.BatchNorm2d(p.head_channels), nn.ReLU(inplace=True),
+                                  nn.Conv2d(p.head_channels, s.num_classes + int(depth), 1))
+
+    def forward(self, images: Tensor) -> dict[str, Tensor]:
+        y = self.head(self.neck(*self.backbone(images)))
+        y = F.interpolate(y, size=images.shape[-2:], mode="bilinear", align_corners=False)
+        out = {"logits": y[:, : self.num_classes]}
+        if self.depth:
+            out["log_depth"] = y[:, self.num_classes]
+        return out
+
+
+def pretrained_state(path: str | Path) -> tuple[dict, dict[str, Tensor]]:
+    """The resolved config (a dict) and the backbone + neck weights of a ``radocc pretrain`` checkpoint."""
+    path = Path(path)
+    ckpt = load_checkpoint_file(path, " (write one with `radocc pretrain`)")
+    hp = ckpt.get("hyper_parameters", {}) if isinstance(ckpt, dict) else {}
+    if hp.get("stage") != "pretrain" or "state_dict" not in ckpt:
+        raise ValueError(f"{path}: not a `radocc pretrain` checkpoint (stage {hp.get('stage')!r}); ImageNet weights "
+                         f"go in [student] backbone_weights instead")
+    prefixes = tuple(f"model.{part}." for part in PRETRAINED_PARTS)
+    state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefixes)}
+    return hp.get("config", {}), state
+
+
+def load_pretrained(model: nn.Module, path: str | Path, where: str = "student") -> None:
+    """Load a pretraining checkpoint's backbone + neck into ``model`` (a ``CameraStudent``, or a
+    teacher's ``.camera``). Refused, listing the first differing keys and shapes, unless every key of
+    the model's backbone and neck is in the checkpoint with the same shape and nothing is left over."""
+    _, state = pretrained_state(path)
+    own = {k: v for k, v in model.state_dict().items() if k.split(".", 1)[0] in PRETRAINED_PARTS}
+    parts = state_mismatches(own, state, where, limit=5)
+    if parts:
+        raise ValueError(f"{path}: its backbone does not match the {where}'s (pretrain with this preset's [student] "
+                         f"backbone and neck_channels):\n  " + "\n  ".join(parts))
+    model.load_state_dict(state, strict=False)
