@@ -132,8 +132,8 @@ def test_configs_refuse_unknown_and_mistyped_fields(tmp_path):
         CameraStudent(dataclasses.replace(_small("tiny"), student=dataclasses.replace(_small("tiny").student, backbone_weights="/nope.pth")))
 
 
-@pytest.mark.parametrize("lift_upsample", [1, 2])
-def test_onnx_and_pt2_exports_equal_pytorch_without_deprecation_warnings(tmp_path, lift_upsample):
+@pytest.mark.parametrize("lift_upsample,neck_stride", [(1, 16), (2, 16), (1, 8)])
+def test_onnx_and_pt2_exports_equal_pytorch_without_deprecation_warnings(tmp_path, lift_upsample, neck_stride):
     import warnings
 
     import numpy as np
@@ -142,7 +142,7 @@ def test_onnx_and_pt2_exports_equal_pytorch_without_deprecation_warnings(tmp_pat
 
     from radocc.models.export import export_student
 
-    cfg = _small("tiny", lift_upsample=lift_upsample)
+    cfg = _small("tiny", lift_upsample=lift_upsample, neck_stride=neck_stride)
     torch.manual_seed(0)
     st = CameraStudent(cfg).eval()
     K, T = nuscenes_rig(64, 96)
@@ -179,3 +179,24 @@ def test_lift_upsample_casts_more_frustum_rays_and_keeps_the_volume():
     assert int((b["features"].abs().sum(1) > 0).sum()) > int((a["features"].abs().sum(1) > 0).sum())
     with pytest.raises(ValueError, match="lift_upsample"):
         CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, lift_upsample=0)))
+
+
+def test_stride_8_neck_adds_c3_and_casts_four_times_the_rays():
+    import torch.nn.functional as F
+
+    cfg = _small("tiny")
+    s16 = CameraStudent(cfg).eval()
+    s8 = CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, neck_stride=8))).eval()
+    assert not any("lat3" in k for k in s16.state_dict())  # stride-16 checkpoints keep their keys
+    assert set(s8.state_dict()) - set(s16.state_dict()) == {"neck.lat3.weight", "neck.lat3.bias"}
+    with torch.no_grad():
+        assert s8(**_inputs())["depth"].shape[-2:] == (8, 12) and s16(**_inputs())["depth"].shape[-2:] == (4, 6)
+        x = torch.randn(2, 3, 64, 96)
+        c3, c4, c5 = s8.backbone(x)
+        assert c3.shape[-2:] == (8, 12) and c4.shape[-2:] == (4, 6) and c5.shape[-2:] == (2, 3)
+        n = s8.neck
+        up = lambda t, ref: F.interpolate(t, size=ref.shape[-2:], mode="bilinear", align_corners=False)
+        ref = n.out(n.lat3(c3) + up(n.lat4(c4) + up(n.lat5(c5), c4), c3))
+        assert torch.allclose(n(c3, c4, c5), ref, atol=1e-6)
+    with pytest.raises(ValueError, match="neck_stride must be 8 or 16"):
+        CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, neck_stride=12)))

@@ -99,8 +99,12 @@ def with_init(variant: dict, seed: int, out: Path) -> dict:
     return dict(variant, train=dict(variant.get("train", {}), init_from=str(init_ckpt)))
 
 
-PRETRAIN_FIELDS = ("backbone", "backbone_weights", "image_size", "neck_channels", "num_classes", "depth_min", "depth_max")
+PRETRAIN_FIELDS = ("backbone", "backbone_weights", "image_size", "neck_channels", "neck_stride", "num_classes", "depth_min",
+                   "depth_max")
 """The [student] fields a pretraining depends on (the rest of the student does not change it)."""
+_ADDED_LATER = {"neck_stride": 16}
+"""Fields added to PRETRAIN_FIELDS after pretrainings were cached: at these values they stay out of
+the hash, so those pretrainings (and the runs that use them) stay cached."""
 
 
 def pretrain_config(base, variant: dict):
@@ -118,7 +122,8 @@ def pretrain_config(base, variant: dict):
     over = variant["pretrain"] if isinstance(variant["pretrain"], dict) else {}
     pre = _build(PretrainConfig, {**dataclasses.asdict(base.pretrain), **over}, "variant pretrain")
     cfg = dataclasses.replace(base, student=_build(StudentConfig, student, "variant"), pretrain=pre)
-    key = json.dumps({"student": {f: student[f] for f in PRETRAIN_FIELDS}, "pretrain": dataclasses.asdict(pre)},
+    fields = {f: student[f] for f in PRETRAIN_FIELDS if _ADDED_LATER.get(f, object()) != student[f]}
+    key = json.dumps({"student": fields, "pretrain": dataclasses.asdict(pre)},
                      sort_keys=True)
     return cfg, hashlib.sha1(key.encode()).hexdigest()[:10]
 

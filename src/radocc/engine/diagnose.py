@@ -323,7 +323,7 @@ def lift_reach(cfg, index: str, split: str = "train", upsamples=(1, 2, 4), max_s
         sem, mask = b["semantics"][0].reshape(-1), b["mask_camera"][0].reshape(-1).bool()
         tot += torch.bincount(sem[mask], minlength=len(OCC3D_CLASSES)).double()
         for up in upsamples:
-            pts = frustum_points(b["K"], b["cam2ego"], b["img_aug"], b["bda"], lift_feature_shape((H, W), up), (H, W), depths)
+            pts = frustum_points(b["K"], b["cam2ego"], b["img_aug"], b["bda"], lift_feature_shape((H, W), up, s.neck_stride), (H, W), depths)
             idx, inside = voxel_pool_index(pts, grid)
             touched = torch.zeros(grid.num_voxels, dtype=torch.bool)
             touched[idx[inside]] = True

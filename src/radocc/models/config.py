@@ -40,7 +40,10 @@ class StudentConfig:
     image_size: tuple[int, int] = (256, 704)
     """Network input (H, W)."""
     neck_channels: int = 256
-    """FPN output channels (stride 16)."""
+    """FPN output channels."""
+    neck_stride: int = 16
+    """Stride of the features the LSS lift casts its rays from: 16 (BEVDet's CustomFPN on C4 + C5) or 8
+    (C3 added: four times the frustum rays, with real image detail rather than upsampling)."""
     lift_upsample: int = 1
     """Bilinear upsampling of the stride-16 features before the LSS lift (1 = BEVDet's stride 16). The
     lift casts one frustum ray per feature pixel, so small images leave most voxels unreached: at

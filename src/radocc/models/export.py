@@ -31,7 +31,7 @@ class DeployedStudent(nn.Module):
         n = K.shape[0]
         h, w = student.image_size
         img_aug = torch.eye(3).expand(n, 3, 3) if img_aug is None else img_aug
-        fh, fw = lift_feature_shape((h, w), student.lift_upsample)
+        fh, fw = lift_feature_shape((h, w), student.lift_upsample, student.feature_stride)
         with torch.no_grad():
             pts = frustum_points(K[None], cam2ego[None], img_aug[None], torch.eye(4)[None], (fh, fw), (h, w), student.view.depths)
             index, inside = voxel_pool_index(pts, student.grid)
@@ -49,8 +49,7 @@ class DeployedStudent(nn.Module):
     def forward(self, images: Tensor) -> Tensor:
         s = self.s
         b, n = images.shape[:2]
-        c4, c5 = s.backbone(images.flatten(0, 1))
-        f = s.neck(c4, c5)
+        f = s.neck(*s.backbone(images.flatten(0, 1)))
         if s.lift_upsample > 1:
             f = torch.nn.functional.interpolate(f, scale_factor=s.lift_upsample, mode="bilinear", align_corners=False)
         x = s.view.net(f)

@@ -53,10 +53,13 @@ def state_mismatches(own: dict, state: dict, name: str = "model", limit: int = 8
 
 
 class ImageBackbone(nn.Module):
-    """Stride-16 and stride-32 features from a torchvision ResNet or a timm Swin."""
+    """Stride-16 and stride-32 features (C4, C5) from a torchvision ResNet or a timm Swin; with
+    ``c3=True`` the stride-8 C3 first. ``forward`` returns the tuple, finest first."""
 
-    def __init__(self, name: str, weights: str | None = None, image_size: tuple[int, int] = (256, 704)) -> None:
+    def __init__(self, name: str, weights: str | None = None, image_size: tuple[int, int] = (256, 704),
+                 c3: bool = False) -> None:
         super().__init__()
+        self.with_c3 = c3
         if name.startswith("resnet"):
             import torchvision
 
@@ -64,37 +67,47 @@ class ImageBackbone(nn.Module):
             load_weights(net, weights, name)
             self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2)
             self.c4, self.c5 = net.layer3, net.layer4
-            ch = [m.conv3.out_channels if hasattr(m, "conv3") else m.conv2.out_channels for m in (net.layer3[-1], net.layer4[-1])]
-            self.kind, self.out_channels = "resnet", ch
+            ch = [m.conv3.out_channels if hasattr(m, "conv3") else m.conv2.out_channels
+                  for m in (net.layer2[-1], net.layer3[-1], net.layer4[-1])]
+            self.kind, self.out_channels = "resnet", ch if c3 else ch[1:]
         elif name.startswith("swin"):
             import timm
 
-            net = timm.create_model(name, pretrained=False, features_only=True, out_indices=(2, 3), img_size=tuple(image_size))
+            net = timm.create_model(name, pretrained=False, features_only=True, out_indices=(1, 2, 3) if c3 else (2, 3),
+                                    img_size=tuple(image_size))
             load_weights(net, weights, name)
             self.net, self.kind = net, "swin"
             self.out_channels = list(net.feature_info.channels())
         else:
             raise ValueError(f"unknown backbone {name!r} (torchvision resnet* or timm swin*)")
 
-    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, x: Tensor) -> tuple[Tensor, ...]:
         if self.kind == "resnet":
-            c4 = self.c4(self.stem(x))
-            return c4, self.c5(c4)
-        c4, c5 = self.net(x)
-        return c4.permute(0, 3, 1, 2).contiguous(), c5.permute(0, 3, 1, 2).contiguous()  # timm swin is NHWC
+            c3 = self.stem(x)
+            c4 = self.c4(c3)
+            return (c3, c4, self.c5(c4)) if self.with_c3 else (c4, self.c5(c4))
+        return tuple(f.permute(0, 3, 1, 2).contiguous() for f in self.net(x))  # timm swin is NHWC
 
 
 class FPNNeck(nn.Module):
-    """BEVDet's CustomFPN: stride-32 upsampled onto stride-16, fused to ``out_channels``."""
+    """BEVDet's CustomFPN: stride-32 upsampled onto stride-16, fused to ``out_channels``; given three
+    inputs (C3, C4, C5) the fused stride-16 map is upsampled once more onto C3 (stride 8)."""
 
     def __init__(self, in_channels: list[int], out_channels: int) -> None:
         super().__init__()
-        self.lat4 = nn.Conv2d(in_channels[0], out_channels, 1)
-        self.lat5 = nn.Conv2d(in_channels[1], out_channels, 1)
+        if len(in_channels) not in (2, 3):
+            raise ValueError(f"FPNNeck takes (C4, C5) or (C3, C4, C5), got {len(in_channels)} inputs")
+        if len(in_channels) == 3:
+            self.lat3 = nn.Conv2d(in_channels[0], out_channels, 1)
+        self.lat4 = nn.Conv2d(in_channels[-2], out_channels, 1)
+        self.lat5 = nn.Conv2d(in_channels[-1], out_channels, 1)
         self.out = nn.Sequential(nn.Conv2d(out_channels, out_channels, 3, padding=1), nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))
 
-    def forward(self, c4: Tensor, c5: Tensor) -> Tensor:
+    def forward(self, *feats: Tensor) -> Tensor:
+        c4, c5 = feats[-2:]
         x = self.lat4(c4) + F.interpolate(self.lat5(c5), size=c4.shape[-2:], mode="bilinear", align_corners=False)
+        if len(feats) == 3:
+            x = self.lat3(feats[0]) + F.interpolate(x, size=feats[0].shape[-2:], mode="bilinear", align_corners=False)
         return self.out(x)
 
 

@@ -17,7 +17,7 @@ PRETRAINED_PARTS = ("backbone", "neck")
 
 class SegmentationNet(nn.Module):
     """The student's ``ImageBackbone`` + ``FPNNeck`` (same names, so their weights move over key for
-    key) and a head on the stride-16 features: 3x3 conv, BN, ReLU, then 1x1 to ``num_classes`` class
+    key) and a head on the neck's features (stride ``neck_stride``): 3x3 conv, BN, ReLU, then 1x1 to ``num_classes`` class
     logits (+ 1 log-depth channel when ``depth``), upsampled bilinearly to the input size.
 
     ``forward(images (B, 3, H, W))`` -> ``{"logits": (B, num_classes, H, W)[, "log_depth": (B, H, W)]}``.
@@ -26,7 +26,7 @@ class SegmentationNet(nn.Module):
     def __init__(self, cfg: ModelConfig, depth: bool = False) -> None:
         super().__init__()
         s, p = cfg.student, cfg.pretrain
-        self.backbone = ImageBackbone(s.backbone, s.backbone_weights, tuple(s.image_size))
+        self.backbone = ImageBackbone(s.backbone, s.backbone_weights, tuple(s.image_size), c3=s.neck_stride == 8)
         self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
         self.num_classes, self.depth = s.num_classes, depth
         self.head = nn.Sequential(nn.Conv2d(s.neck_channels, p.head_channels, 3, padding=1, bias=False),

@@ -36,11 +36,11 @@ class LSSViewTransform(nn.Module):
         return voxel_pool(lifted, index, inside, b, self.grid), depth.view(b, n, -1, h, w)
 
 
-def lift_feature_shape(image_hw: tuple[int, int], lift_upsample: int = 1) -> tuple[int, int]:
-    """(h, w) of the feature map the LSS lift casts its rays from: stride 16 (rounded up, as the
-    backbone's strided convolutions do), times ``lift_upsample``."""
+def lift_feature_shape(image_hw: tuple[int, int], lift_upsample: int = 1, stride: int = 16) -> tuple[int, int]:
+    """(h, w) of the feature map the LSS lift casts its rays from: the neck's stride (rounded up, as
+    the backbone's strided convolutions do), times ``lift_upsample``."""
     h, w = image_hw
-    return -(-h // 16) * lift_upsample, -(-w // 16) * lift_upsample
+    return -(-h // stride) * lift_upsample, -(-w // stride) * lift_upsample
 
 
 class CameraStudent(nn.Module):
@@ -55,7 +55,10 @@ class CameraStudent(nn.Module):
         s = cfg.student
         self.cfg, self.grid = cfg, cfg.grid.build()
         self.image_size = tuple(s.image_size)
-        self.backbone = ImageBackbone(s.backbone, s.backbone_weights, self.image_size)
+        if s.neck_stride not in (8, 16):
+            raise ValueError(f"[student] neck_stride must be 8 or 16, got {s.neck_stride}")
+        self.feature_stride = s.neck_stride
+        self.backbone = ImageBackbone(s.backbone, s.backbone_weights, self.image_size, c3=s.neck_stride == 8)
         self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
         depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
         self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid)
@@ -71,8 +74,7 @@ class CameraStudent(nn.Module):
 
     def encode(self, images: Tensor, K, cam2ego, img_aug, bda) -> tuple[Tensor, Tensor]:
         b, n = images.shape[:2]
-        c4, c5 = self.backbone(images.flatten(0, 1))
-        f = self.neck(c4, c5)
+        f = self.neck(*self.backbone(images.flatten(0, 1)))
         if self.lift_upsample > 1:
             f = nn.functional.interpolate(f, scale_factor=self.lift_upsample, mode="bilinear", align_corners=False)
         f = f.view(b, n, *f.shape[1:])
