@@ -7,7 +7,6 @@ import dataclasses
 import json
 import re
 import shutil
-import zipfile
 from pathlib import Path
 
 import numpy as np

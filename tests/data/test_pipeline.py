@@ -1,6 +1,5 @@
 """Index building and the sample pipeline, on the synthetic world and on a nuScenes-layout folder
 that carries the real Occ3D label file."""
-import json
 import shutil
 from pathlib import Path
 

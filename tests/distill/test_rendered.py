@@ -81,7 +81,7 @@ def test_rays_restricted_to_a_pixel_mask_and_kept_renders():
 
 
 def test_bin_reduction_divides_rdc_by_bins_and_kl_by_classes():
-    from radocc.distill import rdc_loss, semantic_kl_loss
+    from radocc.distill import rdc_loss
 
     K, T, seg = _batch()
     t, s = _logits(0), _logits(1)

@@ -10,7 +10,6 @@ import torch
 from radocc.engine.module import OccupancyModule, lr_factor
 from radocc.engine.run import evaluate, evaluate_distributed, load_checkpoint, results_table, train
 from radocc.models import load_config
-from radocc.models.config import GridConfig
 
 
 def _cfg():

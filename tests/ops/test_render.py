@@ -20,7 +20,6 @@ from radocc.ops import (
     render_weight_from_density,
     sample_uniform,
     semantics_from_logits,
-    traverse_voxels,
 )
 from radocc.ops.render import accumulate_along_rays, sample_density
 
@@ -160,7 +159,6 @@ def test_half_voxel_convention_box_faces_within_1cm():
     # trilinear (Alg. 1) density crosses half the box density exactly at the face
     s = sample_uniform(rays, grid, step_size=0.001)
     sig = sample_density(dens, s)
-    pos = s.position_in_ray()
     for r in range(3):
         m = s.ray_indices == r
         first = torch.nonzero(sig[m] >= 0.5e4)[0, 0]

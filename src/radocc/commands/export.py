@@ -5,8 +5,6 @@ import argparse
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
     from radocc.data.cameras import nuscenes_rig
     from radocc.models import CameraStudent, load_config
     from radocc.models.export import export_student

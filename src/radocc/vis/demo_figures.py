@@ -138,7 +138,6 @@ def demo_figures(out: Path, ckpts: dict, index: str, sample: int = 0, runs_root:
     fig.savefig(figs[-1], dpi=90, bbox_inches="tight")
     plt.close(fig)
     # 2. ray termination distributions along a few rays (paper Fig. 3)
-    from radocc.ops import packed_to_padded
 
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.2))
     rays_idx = np.linspace(len(renders["teacher"][3]) * 0.55, len(renders["teacher"][3]) * 0.95, 4).astype(int)

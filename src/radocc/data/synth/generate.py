@@ -29,10 +29,10 @@ import numpy as np
 import torch
 
 from radocc.classes import FREE, OCC3D_CLASSES
-from radocc.data.cameras import CAMERA_NAMES, camera_to_ego, nuscenes_rig
+from radocc.data.cameras import CAMERA_NAMES, nuscenes_rig
 from radocc.data.synth import nuscenes_schema as ns
 from radocc.data.synth.raycast import PrimTable, cast, inside_lattice
-from radocc.data.synth.world import THINGS, World, generate_world
+from radocc.data.synth.world import World, generate_world
 from radocc.ops import Rays, VoxelGrid, density_from_labels, generate_rays, render_samples, traverse_voxels
 
 EGO_Z = 0.6
