@@ -72,12 +72,17 @@ def _done(ckpt: Path, steps: int | None) -> bool:
         return False
 
 
-def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
+def variant_student(base, variant: dict) -> dict:
+    """The preset's [student] table with the variant's overrides, as plain TOML-like values."""
     from radocc.engine.run import _tuples_to_lists
+
+    return {**_tuples_to_lists(dataclasses.asdict(base.student)), **variant.get("student", {})}
+
+
+def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
     from radocc.models.config import StudentConfig, TrainConfig, _build
 
-    student = _tuples_to_lists(dataclasses.asdict(base.student))
-    student.update(variant.get("student", {}))
+    student = variant_student(base, variant)
     train = dict(dataclasses.asdict(base.train))
     if variant.get("recipe"):  # the recipe first, then the variant's own [train] fields
         from radocc.models.config import load_recipe
@@ -114,10 +119,8 @@ def pretrain_config(base, variant: dict):
     import hashlib
 
     from radocc.models.config import PretrainConfig, StudentConfig, _build
-    from radocc.engine.run import _tuples_to_lists
 
-    student = _tuples_to_lists(dataclasses.asdict(base.student))
-    student.update(variant.get("student", {}))
+    student = variant_student(base, variant)
     student.pop("pretrained", None)
     over = variant["pretrain"] if isinstance(variant["pretrain"], dict) else {}
     pre = _build(PretrainConfig, {**dataclasses.asdict(base.pretrain), **over}, "variant pretrain")
@@ -128,12 +131,17 @@ def pretrain_config(base, variant: dict):
     return cfg, hashlib.sha1(key.encode()).hexdigest()[:10]
 
 
+def pretrain_ckpt(base, variant: dict, out: Path):
+    """The variant's pretraining config and its checkpoint path, OUT/pretrain/<hash>/last.ckpt."""
+    cfg, key = pretrain_config(base, variant)
+    return cfg, out / "pretrain" / key / "last.ckpt"
+
+
 def with_pretrain(variant: dict, base, out: Path) -> dict:
     """The variant with ``pretrain`` resolved to [student] pretrained = OUT/pretrain/<hash>/last.ckpt."""
     if not variant.get("pretrain"):
         return variant
-    _, key = pretrain_config(base, variant)
-    ckpt = out / "pretrain" / key / "last.ckpt"
+    _, ckpt = pretrain_ckpt(base, variant, out)
     return dict(variant, student=dict(variant.get("student", {}), pretrained=str(ckpt)))
 
 
@@ -141,8 +149,7 @@ def ensure_pretrain(base, variant: dict, world: Path, out: Path, prefix: str = "
     """``radocc pretrain`` for the variant's backbone on the world's training images, unless cached."""
     from radocc.engine.pretrain import pretrain
 
-    cfg, key = pretrain_config(base, variant)
-    ckpt = out / "pretrain" / key / "last.ckpt"
+    cfg, ckpt = pretrain_ckpt(base, variant, out)
     if _done(ckpt, cfg.pretrain.steps):
         return ckpt
     print(f"{prefix}pretraining the {cfg.student.backbone} backbone ({cfg.pretrain.steps} steps) in {ckpt.parent}", flush=True)

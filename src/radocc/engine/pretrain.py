@@ -120,13 +120,12 @@ def evaluate_pretrain(ckpt: str | Path, index: str | Path | dict, split: str = "
     from radocc.data.index import load_index
     from radocc.engine.run import _tuples_to_lists
     from radocc.models.config import _build
+    from radocc.models.pretrain import pretrained_state
 
-    hp = torch.load(ckpt, map_location="cpu", weights_only=True)
-    if hp.get("hyper_parameters", {}).get("stage") != "pretrain":
-        raise ValueError(f"{ckpt}: not a `radocc pretrain` checkpoint")
-    cfg = _build(ModelConfig, _tuples_to_lists(hp["hyper_parameters"]["config"]), f"{ckpt}:config")
+    config, state = pretrained_state(ckpt, parts=None)
+    cfg = _build(ModelConfig, _tuples_to_lists(config), f"{ckpt}:config")
     net = SegmentationNet(cfg, depth=cfg.pretrain.depth_weight > 0)
-    net.load_state_dict({k[len("model."):]: v for k, v in hp["state_dict"].items() if k.startswith("model.")})
+    net.load_state_dict(state)
     net.eval()
     idx = load_index(index) if not isinstance(index, dict) else index
     ds = ImageSegDataset(idx, split, tuple(cfg.student.image_size), sky=cfg.student.num_classes - 1)

@@ -42,15 +42,16 @@ class SegmentationNet(nn.Module):
         return out
 
 
-def pretrained_state(path: str | Path) -> tuple[dict, dict[str, Tensor]]:
-    """The resolved config (a dict) and the backbone + neck weights of a ``radocc pretrain`` checkpoint."""
+def pretrained_state(path: str | Path, parts: tuple[str, ...] | None = PRETRAINED_PARTS) -> tuple[dict, dict[str, Tensor]]:
+    """The resolved config (a dict) and the weights of a ``radocc pretrain`` checkpoint: those of
+    ``parts`` (default the backbone + neck), or of the whole :class:`SegmentationNet` (``None``)."""
     path = Path(path)
     ckpt = load_checkpoint_file(path, " (write one with `radocc pretrain`)")
     hp = ckpt.get("hyper_parameters", {}) if isinstance(ckpt, dict) else {}
     if hp.get("stage") != "pretrain" or "state_dict" not in ckpt:
         raise ValueError(f"{path}: not a `radocc pretrain` checkpoint (stage {hp.get('stage')!r}); ImageNet weights "
                          f"go in [student] backbone_weights instead")
-    prefixes = tuple(f"model.{part}." for part in PRETRAINED_PARTS)
+    prefixes = tuple(f"model.{part}." for part in parts) if parts else ("model.",)
     state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefixes)}
     return hp.get("config", {}), state
 
