@@ -170,6 +170,49 @@ def test_same_seed_gives_byte_identical_files(world, tmp_path):
     assert a == b
 
 
+def test_interrupted_generation_resumes_to_the_same_files(world, tmp_path, monkeypatch):
+    """A run killed in its second scene keeps the first (its tables in .synth-parts) and a rerun
+    generates only the rest, to the same bytes as an uninterrupted run."""
+    import radocc.data.synth.generate as gen
+
+    out, _, _ = world
+    again = tmp_path / "again"
+    real_npz, calls = gen._deterministic_npz, []
+
+    def dies_in_scene_1(path, **arrays):
+        calls.append(path)
+        if len(calls) == 3:  # scene 0 wrote 2 frames; die in scene 1's first
+            raise KeyboardInterrupt
+        real_npz(path, **arrays)
+
+    monkeypatch.setattr(gen, "_deterministic_npz", dies_in_scene_1)
+    with pytest.raises(KeyboardInterrupt):
+        synthesize(again, scenes=2, frames=2, seed=3, progress=False)
+    assert [p.name for p in (again / ".synth-parts").iterdir()] == ["scene-0000.json"]
+    assert not (again / "v1.0-synth").exists()
+    monkeypatch.setattr(gen, "_deterministic_npz", real_npz)
+    real_world, worlds = gen.generate_world, []
+    monkeypatch.setattr(gen, "generate_world", lambda *a, **k: worlds.append(1) or real_world(*a, **k))
+    synthesize(again, scenes=2, frames=2, seed=3, progress=False)
+    assert len(worlds) == 1  # scene 0 was not generated again
+    assert not (again / ".synth-parts").exists()
+
+    def digest(root):
+        return {str(p.relative_to(root)): hashlib.md5(p.read_bytes()).hexdigest()
+                for p in sorted(Path(root).rglob("*")) if p.is_file() and p.name != "synth_summary.json"}
+
+    assert digest(out) == digest(again)
+
+
+def test_study_preset_has_four_times_the_mini_training_frames():
+    from radocc.data.synth import PRESETS
+
+    mini, study = PRESETS["mini"], PRESETS["study"]
+    mini_train = (mini.scenes - round(mini.scenes * 0.25)) * mini.frames
+    assert (study.scenes - study.val_scenes) * study.frames >= 4 * mini_train
+    assert study.grid == mini.grid and study.image == mini.image and study.val_scenes >= 2
+
+
 def test_class_frequencies_look_like_a_street(world):
     _, summary, _ = world
     f = summary["class_frequency"]

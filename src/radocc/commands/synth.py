@@ -9,7 +9,7 @@ def run(args: argparse.Namespace) -> int:
     from radocc.data.synth import synthesize
 
     summary = synthesize(args.out, scenes=args.scenes, frames=args.frames, seed=args.seed, preset=args.preset)
-    print(f"wrote {args.scenes} scenes x {args.frames} frames ({args.preset}) to {args.out}: "
+    print(f"wrote {summary['scenes']} scenes x {summary['frames']} frames ({args.preset}) to {args.out}: "
           f"{summary['seconds_per_frame']:.2f} s per frame")
     print("split: " + json.dumps(summary["split"]))
     if args.figure:
@@ -23,9 +23,11 @@ def run(args: argparse.Namespace) -> int:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="generate the synthetic world (nuScenes tables + files, Occ3D ground truth)")
     p.add_argument("--out", required=True, help="output folder (the nuScenes dataroot)")
-    p.add_argument("--scenes", type=int, default=8)
-    p.add_argument("--frames", type=int, default=8, help="keyframes per scene (2 Hz)")
+    p.add_argument("--scenes", type=int, default=None, help="scenes (default: the preset's; mini 8, study 14)")
+    p.add_argument("--frames", type=int, default=None, help="keyframes per scene, 2 Hz (default: the preset's; mini 8, study 16)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--preset", choices=("mini", "occ3d"), default="mini")
+    p.add_argument("--preset", choices=("mini", "study", "occ3d"), default="mini",
+                   help="mini: the demo's world (6 training scenes x 8 frames); study: 4x its training frames "
+                        "(12 x 16, 2 held-out scenes x 16); occ3d: the Occ3D grid and nuScenes image size")
     p.add_argument("--figure", default=None, help="also write a PNG of the first frame here")
     p.set_defaults(func=run)

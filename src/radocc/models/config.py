@@ -61,7 +61,9 @@ class StudentConfig:
     history: int = 0
     """History frames fused by warping (paper: 3 on val, 8 on test)."""
     decoder: str = "ssc"
-    """``ssc`` (3D conv blocks, concatenated, linear projection) or ``bev`` (FlashOcc channel-to-height)."""
+    """``ssc`` (3D conv blocks, concatenated, linear projection), ``bev`` (FlashOcc channel-to-height,
+    2D convs at one scale) or ``bev_unet`` (2D convs at strides 1, 2, 4 with skips, channel-to-height;
+    ``decoder_blocks`` is not used)."""
     decoder_channels: int = 64
     """Channels inside the decoder."""
     decoder_blocks: int = 3

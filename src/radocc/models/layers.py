@@ -151,6 +151,46 @@ class BEVDecoder(nn.Module):
         return y.view(b, self.num_classes, Z, X, Y).permute(0, 1, 3, 4, 2).contiguous()
 
 
+class BEVUNetDecoder(nn.Module):
+    """A BEVDet / FlashOcc-style BEV encoder: height folded into channels, a 2D trunk at strides 1, 2
+    and 4 (two 3x3 convs at each), FPN-LSS-style upsampling with skip connections back to stride 1,
+    then channel-to-height. Its receptive field spans ~40 voxels where ``ssc``'s four 3x3x3 convs
+    span 9, and on a CPU its 2D convs cost less than those 3D convs (docs/DESIGN.md, "study preset").
+
+    x: (B, C, X, Y, Z) -> logits (B, num_classes, X, Y, Z); X and Y must be divisible by 4.
+    """
+
+    def __init__(self, in_channels: int, channels: int, num_classes: int, height: int) -> None:
+        super().__init__()
+
+        def cbr(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
+            return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+        c1, c2, c4 = channels * 2, channels * 4, channels * 8
+        self.stem = nn.Sequential(cbr(in_channels * height, c1, 1), cbr(c1, c1))
+        self.down2 = nn.Sequential(cbr(c1, c2, stride=2), cbr(c2, c2))
+        self.down4 = nn.Sequential(cbr(c2, c4, stride=2), cbr(c4, c4))
+        self.lat4 = cbr(c4, c2, 1)
+        self.up2 = cbr(c2 * 2, c2)
+        self.lat2 = cbr(c2, c1, 1)
+        self.up1 = cbr(c1 * 2, c1)
+        self.head = nn.Conv2d(c1, num_classes * height, 1)
+        self.num_classes, self.height = num_classes, height
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, c, X, Y, Z = x.shape
+        if X % 4 or Y % 4:
+            raise ValueError(f"the bev_unet decoder needs X and Y divisible by 4, got {X} x {Y}")
+        up = lambda t: nn.functional.interpolate(t, scale_factor=2, mode="bilinear", align_corners=False)  # noqa: E731
+        f1 = self.stem(x.permute(0, 1, 4, 2, 3).reshape(b, c * Z, X, Y))
+        f2 = self.down2(f1)
+        f4 = self.down4(f2)
+        g2 = self.up2(torch.cat([f2, up(self.lat4(f4))], 1))
+        g1 = self.up1(torch.cat([f1, up(self.lat2(g2))], 1))
+        y = self.head(g1)
+        return y.view(b, self.num_classes, Z, X, Y).permute(0, 1, 3, 4, 2).contiguous()
+
+
 def _prior_bias(conv: nn.Module, num_classes: int, height: int, free_prior: float = 0.9) -> None:
     """Start with p(free) = ``free_prior`` everywhere (most voxels are free), so an untrained model
     is mostly transparent when rendered and the cross-entropy starts near the data's prior."""
@@ -169,4 +209,8 @@ def build_decoder(kind: str, in_channels: int, channels: int, blocks: int, num_c
         dec = BEVDecoder(in_channels, channels, blocks, num_classes, height)
         _prior_bias(dec.head, num_classes, height)
         return dec
-    raise ValueError(f"decoder must be 'ssc' or 'bev', got {kind!r}")
+    if kind == "bev_unet":
+        dec = BEVUNetDecoder(in_channels, channels, num_classes, height)
+        _prior_bias(dec.head, num_classes, height)
+        return dec
+    raise ValueError(f"decoder must be 'ssc', 'bev' or 'bev_unet', got {kind!r}")

@@ -51,11 +51,17 @@ class Preset:
     lidar_azimuths: int
     lidar_range: float
     subsamples: tuple[int, int, int]
+    scenes: int = 8  # default scene count
+    frames: int = 8  # default keyframes per scene
+    val_scenes: int | None = None  # held-out scenes; None: a quarter of the scenes
 
 
+_MINI_GRID = VoxelGrid((-20.0, -20.0, -1.0), (20.0, 20.0, 5.4), (0.4, 0.4, 0.8))
 PRESETS = {
-    # mini: the demo's world, sized for a 2-core CPU (docs/DESIGN.md, "mini preset")
-    "mini": Preset(VoxelGrid((-20.0, -20.0, -1.0), (20.0, 20.0, 5.4), (0.4, 0.4, 0.8)), (96, 264), 720, 50.0, (2, 2, 2)),
+    # mini: the demo's world, sized for a 2-core CPU (docs/DESIGN.md, "mini preset"): 6 x 8 training frames
+    "mini": Preset(_MINI_GRID, (96, 264), 720, 50.0, (2, 2, 2)),
+    # study: mini's sensors and grid, 4x its training frames (12 scenes x 16), 2 held-out scenes x 16
+    "study": Preset(_MINI_GRID, (96, 264), 720, 50.0, (2, 2, 2), scenes=14, frames=16, val_scenes=2),
     "occ3d": Preset(VoxelGrid.occ3d(), (450, 800), 1084, 70.0, (2, 2, 2)),
 }
 
@@ -215,13 +221,17 @@ def lidar_directions(n_az: int) -> tuple[np.ndarray, np.ndarray]:
     return d, ring
 
 
-def synthesize(out: str | Path, scenes: int = 8, frames: int = 8, seed: int = 0, preset: str = "mini",
+def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = None, seed: int = 0, preset: str = "mini",
                val_fraction: float = 0.25, progress: bool = True, image: tuple[int, int] | None = None,
                lidar_azimuths: int | None = None) -> dict:
-    """Generate ``scenes`` scenes of ``frames`` keyframes into ``out`` (see the module docstring).
+    """Generate ``scenes`` scenes of ``frames`` keyframes into ``out`` (see the module docstring);
+    ``None`` takes the preset's counts (and its held-out scene count, else ``val_fraction``).
 
     ``image`` and ``lidar_azimuths`` override the preset's stored image size and LiDAR resolution.
-    Returns a summary: per-frame seconds, class frequencies of the Occ3D labels, the split.
+    Resumable: each finished scene leaves its tables in ``out/.synth-parts/``; a rerun with the same
+    arguments skips those scenes (a scene is fully rewritten if it was interrupted). The tables are
+    written once every scene is done. Returns a summary: per-frame seconds, class frequencies of the
+    Occ3D labels, the split.
     """
     import time
 
@@ -230,11 +240,14 @@ def synthesize(out: str | Path, scenes: int = 8, frames: int = 8, seed: int = 0,
 
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    cfg = PRESETS[preset]
+    explicit_scenes = scenes is not None
+    scenes = cfg.scenes if scenes is None else scenes
+    frames = cfg.frames if frames is None else frames
     if scenes < 1 or frames < 1:
         raise ValueError(f"scenes and frames must be >= 1, got {scenes} and {frames}")
     import dataclasses
 
-    cfg = PRESETS[preset]
     if image is not None:
         cfg = dataclasses.replace(cfg, image=tuple(image))
     if lidar_azimuths is not None:
@@ -263,12 +276,30 @@ def synthesize(out: str | Path, scenes: int = 8, frames: int = 8, seed: int = 0,
             rot, tr, K = m[:3, :3], m[:3, 3], K_all[ci].double().numpy().tolist()
         T["calibrated_sensor"].append({"token": token(seed, "calib", ch), "sensor_token": token(seed, "sensor", ch),
                                        "translation": tr.tolist(), "rotation": matrix_to_quaternion(rot), "camera_intrinsic": K})
-    n_val = max(1, int(round(scenes * val_fraction))) if scenes > 1 else 0
+    if cfg.val_scenes is not None and not explicit_scenes:
+        n_val = cfg.val_scenes
+    else:
+        n_val = max(1, int(round(scenes * val_fraction))) if scenes > 1 else 0
     split = {"train": [f"scene-{i:04d}" for i in range(scenes - n_val)], "val": [f"scene-{i:04d}" for i in range(scenes - n_val, scenes)]}
     class_counts = np.zeros(18, np.int64)
     frame_seconds = []
     bar = tqdm(total=scenes * frames, desc=f"synth {preset}", unit="frame", disable=not progress)
+    parts = out / ".synth-parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    part_key = {"seed": seed, "frames": frames, "preset": repr(cfg), "version": VERSION}
     for si in range(scenes):
+        part = parts / f"scene-{si:04d}.json"
+        if part.exists():
+            done = json.loads(part.read_text())
+            if done["key"] == part_key:
+                for name, rows in done["tables"].items():
+                    T[name].extend(rows)
+                class_counts += np.asarray(done["class_counts"], np.int64)
+                frame_seconds.extend(done["frame_seconds"])
+                bar.update(frames)
+                continue
+        start = {name: len(rows) for name, rows in T.items()}
+        counts0, nsec0 = class_counts.copy(), len(frame_seconds)
         rng = np.random.default_rng([seed, si])
         world = generate_world(rng, duration=frames * 0.5)
         scene_name = f"scene-{si:04d}"
@@ -397,6 +428,11 @@ def synthesize(out: str | Path, scenes: int = 8, frames: int = 8, seed: int = 0,
             T["instance"].append({"token": token(seed, "instance", si, inst_id),
                                   "category_token": token(seed, "category", ns.NUSCENES_CATEGORIES[ns.OCC3D_TO_RAW[p.cls]]),
                                   "nbr_annotations": len(toks), "first_annotation_token": toks[0], "last_annotation_token": toks[-1]})
+        tmp = part.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"key": part_key, "tables": {name: rows[start[name]:] for name, rows in T.items()},
+                                   "class_counts": (class_counts - counts0).tolist(),
+                                   "frame_seconds": frame_seconds[nsec0:]}))
+        tmp.replace(part)
     bar.close()
     (out / VERSION).mkdir(parents=True, exist_ok=True)
     for name, rows in T.items():
@@ -406,6 +442,9 @@ def synthesize(out: str | Path, scenes: int = 8, frames: int = 8, seed: int = 0,
     summary = {"preset": preset, "scenes": scenes, "frames": frames, "seed": seed, "split": split,
                "seconds_per_frame": float(np.mean(frame_seconds)), "class_frequency": dict(zip(OCC3D_CLASSES, freq.tolist()))}
     (out / "synth_summary.json").write_text(json.dumps(summary, indent=1))
+    import shutil
+
+    shutil.rmtree(parts)  # complete: the tables hold every scene
     return summary
 
 
