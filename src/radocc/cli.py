@@ -9,13 +9,13 @@ from radocc import __version__
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``radocc`` parser with every subcommand (each module's ``add_parser``)."""
-    from radocc.commands import (ablate, demo, diagnose, export, prepare, pretrain, profile, render, segments, synth,
-                                 train, vis)
+    from radocc.commands import (ablate, demo, diagnose, export, prepare, pretrain, profile, render, segments, study,
+                                 synth, train, vis)
 
     parser = argparse.ArgumentParser(prog="radocc", description=__doc__)
     parser.add_argument("--version", action="version", version=f"radocc {__version__}")
     sub = parser.add_subparsers(dest="command")
-    for module in (ablate, demo, diagnose, export, prepare, pretrain, profile, render, segments, synth, train, vis):
+    for module in (ablate, demo, diagnose, export, prepare, pretrain, profile, render, segments, study, synth, train, vis):
         module.add_parser(sub)
     return parser
 

@@ -36,7 +36,7 @@ def _points(n=2000, seed=0):
     return p
 
 
-@pytest.mark.parametrize("preset", ["tiny", "r50", "swinb"])
+@pytest.mark.parametrize("preset", ["tiny", "study", "r50", "swinb"])
 def test_every_preset_builds_and_gives_logits_of_the_grid(preset):
     cfg = _small(preset, history=0)
     st = CameraStudent(cfg).eval()
@@ -50,7 +50,7 @@ def test_every_preset_builds_and_gives_logits_of_the_grid(preset):
     assert tout["logits"].shape == (1, 18, X, Y, Z)
 
 
-@pytest.mark.parametrize("decoder", ["ssc", "bev"])
+@pytest.mark.parametrize("decoder", ["ssc", "bev", "bev_unet"])
 def test_gradients_reach_every_trainable_parameter(decoder):
     cfg = _small("tiny", history=1, decoder=decoder)
     st = CameraStudent(cfg)
@@ -64,6 +64,31 @@ def test_gradients_reach_every_trainable_parameter(decoder):
     assert dead == []
     lidar_only = FusionTeacher(dataclasses.replace(cfg, teacher=dataclasses.replace(cfg.teacher, use_camera=False)))
     assert lidar_only([_points()])["logits"].shape[1] == 18
+
+
+def test_bev_unet_decoder_reaches_far_and_starts_at_the_free_prior():
+    """An impulse in one voxel moves the bev_unet decoder's logits 12 voxels away (its strides 2 and 4);
+    ssc's four 3x3x3 convs reach 3 voxels. Untrained, both predict p(free) = 0.9 up to the features'
+    contribution; an XY size not divisible by 4 is refused."""
+    from radocc.models.layers import build_decoder
+
+    torch.manual_seed(0)
+    x = torch.zeros(1, 8, 40, 40, 4)
+    spike = x.clone()
+    spike[0, :, 20, 20, 1] = 5.0
+    for kind, reach in (("bev_unet", 12), ("ssc", 3)):
+        dec = build_decoder(kind, 8, 8, 3, 18, 4).eval()
+        with torch.no_grad():
+            d = (dec(spike) - dec(x)).abs().amax(dim=(1, 4))[0]
+        moved = torch.nonzero(d > 1e-6)
+        assert (moved - 20).abs().amax() >= reach
+        if kind == "ssc":
+            assert (moved - 20).abs().amax() <= 4
+    dec = build_decoder("bev_unet", 8, 8, 3, 18, 4)
+    p_free = dec.head.bias.detach().view(18, 4)[:, 0].softmax(0)[-1]
+    assert abs(float(p_free) - 0.9) < 1e-6
+    with pytest.raises(ValueError, match="divisible by 4"):
+        dec(torch.zeros(1, 8, 42, 40, 4))
 
 
 def test_student_forward_never_touches_lidar():

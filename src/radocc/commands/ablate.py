@@ -318,6 +318,8 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise SystemExit(f"unknown variant(s) {unknown}; known: {sorted(variants)}; groups: {sorted(groups)}")
     names = list(dict.fromkeys(names))
+    if getattr(args, "pretrain", False):  # every student (and the teacher's camera branch) from `radocc pretrain`
+        variants = {n: dict(v, pretrain=v.get("pretrain", True)) for n, v in variants.items()}
     seeds = [int(s) for s in args.seeds.split(",")]
     world, out = Path(args.world), Path(args.out)
     index = world / "index.json"
@@ -329,9 +331,14 @@ def run(args: argparse.Namespace) -> int:
     teacher = Path(args.teacher) if args.teacher else out / "teacher" / "last.ckpt"
     started = time.perf_counter()
     if not _done(teacher, 1):
-        print(f"training the shared teacher ({steps} steps) -> {teacher}")
         tcfg = dataclasses.replace(base, train=dataclasses.replace(base.train, max_steps=steps, seed=0))
+        if getattr(args, "pretrain", False):
+            pre = ensure_pretrain(base, {"pretrain": True}, world, out, progress=not args.quiet)
+            tcfg = dataclasses.replace(tcfg, teacher=dataclasses.replace(tcfg.teacher, pretrained=str(pre)))
+        print(f"training the shared teacher ({steps} steps) -> {teacher}", flush=True)
+        t0 = time.perf_counter()
         teacher = train(tcfg, str(index), "teacher", teacher.parent, progress=not args.quiet)
+        print(f"  teacher trained in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
     torch.set_num_threads(args.threads)
     plan = [(n, s) for n in names for s in seeds]
     for k, (name, seed) in enumerate(plan):
@@ -392,4 +399,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--variants-file", default=str(default_file))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--cached-only", action="store_true", help="train nothing: evaluate and tabulate the cached runs")
+    p.add_argument("--pretrain", action="store_true", help="every student and the teacher's camera branch start from "
+                   "`radocc pretrain` on the world's training images (the preset's [pretrain] table; cached)")
     p.set_defaults(func=run)

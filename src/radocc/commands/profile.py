@@ -1,5 +1,6 @@
-"""``radocc profile --config C``: parameters, training and inference seconds per sample of the
-student, the teacher and the distillation step, like the paper's supplementary complexity table."""
+"""``radocc profile --config C[,C2...]``: parameters, training and inference seconds per sample of
+the student, the teacher and the distillation step, like the paper's supplementary complexity
+table; several presets side by side in one run, and (``--ops N``) torch.profiler's top operators."""
 from __future__ import annotations
 
 import argparse
@@ -81,18 +82,73 @@ def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | 
     return rows
 
 
+def top_ops(config: str, limit: int = 12, threads: int | None = None) -> str:
+    """torch.profiler's table of the student training step's most expensive operators (self CPU
+    time, grouped by input shape), three steps after two warm-up steps."""
+    import torch
+    import torch.nn.functional as F
+    from torch.profiler import ProfilerActivity, profile as torch_profile
+
+    from radocc.data.cameras import nuscenes_rig
+    from radocc.models import CameraStudent, load_config
+
+    if threads:
+        torch.set_num_threads(threads)
+    cfg = load_config(config)
+    grid = cfg.grid.build()
+    h, w = cfg.student.image_size
+    K, T = nuscenes_rig(h, w)
+    inp = dict(images=torch.randn(1, 6, 3, h, w), K=K[None], cam2ego=T[None], img_aug=torch.eye(3).expand(1, 6, 3, 3).clone(),
+               bda=torch.eye(4)[None])
+    if cfg.student.history:
+        k = cfg.student.history
+        inp.update(history_images=torch.randn(1, k, 6, 3, h, w), history_poses=torch.eye(4).expand(1, k, 4, 4).clone())
+    target = torch.randint(0, 18, (1, *grid.shape))
+    student = CameraStudent(cfg).train()
+
+    def step():
+        F.cross_entropy(student(**inp)["logits"], target).backward()
+
+    step(), step()
+    with torch_profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        for _ in range(3):
+            step()
+    return prof.key_averages(group_by_input_shape=True).table(sort_by="self_cpu_time_total", row_limit=limit,
+                                                              max_name_column_width=32, max_shapes_column_width=60)
+
+
 def run(args: argparse.Namespace) -> int:
-    rows = profile(args.config, args.repeats, args.rays, args.threads)
-    print(f"| Model ({args.config}) | Training (s/sample) | Inference (s/sample) | #Param |")
-    print("| --- | ---: | ---: | ---: |")
-    for r in rows:
-        print(f"| {r['model']} | {r['train_s']:.2f} | {r['infer_s']:.2f} | {r['params_m']:.2f}M |")
+    configs = [c.strip() for c in args.config.split(",") if c.strip()]
+    results = {}
+    for config in configs:
+        rows = profile(config, args.repeats, args.rays, args.threads)
+        results[config] = rows
+        print(f"| Model ({config}) | Training (s/sample) | Inference (s/sample) | #Param |")
+        print("| --- | ---: | ---: | ---: |")
+        for r in rows:
+            print(f"| {r['model']} | {r['train_s']:.2f} | {r['infer_s']:.2f} | {r['params_m']:.2f}M |")
+        print()
+    if len(configs) > 1:
+        ref = results[configs[0]][0]["train_s"]
+        print("student training step, measured in this run: " + "; ".join(
+            f"{c} {results[c][0]['train_s']:.3f} s ({results[c][0]['train_s'] / ref:.2f}x {configs[0]})" for c in configs))
+    if args.ops:
+        for config in configs:
+            print(f"\nstudent training step of {config}, top operators (torch.profiler, 3 steps):")
+            print(top_ops(config, args.ops, args.threads))
+    if args.json:
+        import json
+
+        print(json.dumps(results))
     return 0
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("profile", help="parameters and seconds per sample of student, teacher, distillation step")
-    p.add_argument("--config", required=True, help="preset name (tiny, r50, swinb) or TOML path")
+    p.add_argument("--config", required=True, help="preset name (tiny, study, r50, swinb) or TOML path; several, "
+                   "comma-separated, are measured side by side in this run (e.g. tiny,study)")
+    p.add_argument("--ops", type=int, default=0, help="also print the N most expensive operators of each student step")
+    p.add_argument("--json", action="store_true", help="also print the measurements as JSON")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rays", type=int, default=4096, help="rays per distillation step")
     p.add_argument("--threads", type=int, default=None)

@@ -1,0 +1,69 @@
+"""``radocc study``: the [regime] experiment. The ``study`` world (4x the demo's training frames),
+``radocc pretrain`` of the ``study`` preset's backbone + neck on its training images, a teacher whose
+camera branch starts from it, then students (each from the pretrained backbone) of a variant group,
+evaluated on the held-out scenes and tabulated with mean ± std over seeds. Every stage is cached
+(the world is resumable per scene, pretraining and runs like ``radocc ablate``'s)."""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+# Minutes each stage took on the 2-core development machine (Xeon 2.0 GHz, docs/results.md, "study").
+STAGE_MINUTES = {"world": 13.0, "pretrain": 7.0, "teacher": 12.0, "baseline": 9.0, "distill": 25.0}
+
+
+def run(args: argparse.Namespace) -> int:
+    from radocc.commands import ablate
+    from radocc.data.index import build_index
+    from radocc.data.synth import PRESETS, VERSION, synthesize
+
+    out = Path(args.out)
+    world = Path(args.world) if args.world else out / "world"
+    variants, groups = ablate.load_variants(args.variants_file)
+    names = [n for item in args.variants.split(",") for n in (groups.get(item.strip()) or [item.strip()])]
+    seeds = args.seeds.split(",")
+    todo = []
+    if not (world / VERSION / "scene.json").exists():
+        todo.append(("world", 1))
+    if not (out / "teacher" / "last.ckpt").exists():
+        todo += [("pretrain", 1), ("teacher", 1)]
+    runs = [(n, s) for n in names for s in seeds if not (out / "runs" / f"{n}-s{s}" / "last.ckpt").exists()]
+    kinds = [variants[n]["stage"] if n in variants else "baseline" for n, _ in runs]
+    todo += [(k if k in STAGE_MINUTES else "distill", 1) for k in kinds]
+    est = sum(STAGE_MINUTES[k] * n for k, n in todo)
+    print(f"radocc study: {len(names)} variant(s) x {len(seeds)} seed(s) in {out}; about {est:.0f} min on a 2-core CPU "
+          f"for what is not cached ({', '.join(k for k, _ in todo) or 'nothing'})", flush=True)
+    t0 = time.perf_counter()
+    if not (world / VERSION / "scene.json").exists():
+        p = PRESETS["study"]
+        print(f"generating the study world ({p.scenes} scenes x {p.frames} frames, {p.val_scenes} held out) in {world}",
+              flush=True)
+        synthesize(world, preset="study", seed=args.seed, progress=not args.quiet)
+        print(f"  world in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
+    if not (world / "index.json").exists():
+        build_index(world, VERSION, out=world / "index.json", progress=False)
+    ns = argparse.Namespace(variants=args.variants, seeds=args.seeds, world=str(world), eval_index=None, split="val",
+                            teacher=None, out=str(out), config=args.config, steps=args.steps, threads=args.threads,
+                            table=args.table, variants_file=args.variants_file, quiet=args.quiet, cached_only=False,
+                            pretrain=True)
+    rc = ablate.run(ns)
+    print(f"radocc study: {(time.perf_counter() - t0) / 60:.1f} min in all this sitting")
+    return rc
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    default_file = Path(__file__).resolve().parents[3] / "configs" / "ablations.toml"
+    p = sub.add_parser("study", help="the study regime: 4x world, pretrained backbones, variants x seeds (cached)")
+    p.add_argument("--out", default="outputs/study")
+    p.add_argument("--world", default=None, help="the study world folder (default OUT/world; generated if absent)")
+    p.add_argument("--config", default="study")
+    p.add_argument("--variants", default="study", help="variant or group names of configs/ablations.toml")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--steps", type=int, default=None, help="training steps per model (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0, help="the world's seed")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--table", default="study", help="table file stem in OUT")
+    p.add_argument("--variants-file", default=str(default_file))
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
