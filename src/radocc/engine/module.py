@@ -10,7 +10,8 @@ from torch import Tensor
 
 from radocc.classes import FREE
 from radocc.distill import RenderedDistillation, feature_kd_loss, prob_kd_loss
-from radocc.models import CameraStudent, FusionTeacher, ModelConfig
+from radocc.models import FusionTeacher, ModelConfig, build_student
+from radocc.ops.lovasz import lovasz_softmax
 
 STAGES = ("teacher", "baseline", "distill")
 CAMERA_KEYS = ("images", "K", "cam2ego", "img_aug", "bda")
@@ -161,7 +162,7 @@ class OccupancyModule(L.LightningModule):
             raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
         self.cfg, self.stage = cfg, stage
         self.save_hyperparameters({"config": dataclasses.asdict(cfg), "stage": stage})
-        self.model = FusionTeacher(cfg) if stage == "teacher" else CameraStudent(cfg)
+        self.model = FusionTeacher(cfg) if stage == "teacher" else build_student(cfg)
         self.frozen_teacher = None
         self.distill = None
         self.register_buffer("class_weight", class_weight if class_weight is not None else torch.ones(cfg.student.num_classes))
@@ -169,6 +170,12 @@ class OccupancyModule(L.LightningModule):
         self.bad_steps = 0
         self._skip_update = False
         t = cfg.train
+        if stage != "teacher" and cfg.student.kind == "tpv" and t.lambda_depth > 0:
+            raise ValueError("[train] lambda_depth supervises the LSS lift's depth distribution; the TPV student has "
+                             "none (set lambda_depth = 0)")
+        if t.lambda_lovasz > 0 and (stage == "teacher" or cfg.student.kind != "tpv"):
+            raise ValueError("[train] lambda_lovasz is the TPV student's point loss (TPVFormer's Lovasz-softmax on the "
+                             "lidarseg points); this run trains a " + ("teacher" if stage == "teacher" else "dense student"))
         if t.ray_pixels not in RAY_PIXELS:
             raise ValueError(f"[train] ray_pixels must be one of {RAY_PIXELS}, got {t.ray_pixels!r}")
         if stage == "distill":
@@ -191,6 +198,8 @@ class OccupancyModule(L.LightningModule):
     def forward(self, batch: dict) -> dict:
         if self.stage == "teacher":
             return self.model(batch["points"], **camera_inputs(batch))
+        if self.cfg.train.lambda_lovasz > 0:  # the TPV student decodes the lidarseg points too
+            return self.model(**camera_inputs(batch), points=batch["lidarseg_points"])
         return self.model(**camera_inputs(batch))
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
@@ -205,6 +214,11 @@ class OccupancyModule(L.LightningModule):
         else:
             target, mask = batch["semantics"], select_mask(batch, t.loss_mask)
         losses = {"loss_occ": occupancy_loss(out["logits"], target, mask, weight)}
+        if t.lambda_lovasz > 0:
+            pl = [lg[inside] for lg, inside in zip(out["point_logits"], out["point_inside"])]
+            pt = [lb.to(self.device)[inside] for lb, inside in zip(batch["lidarseg_labels"], out["point_inside"])]
+            losses["loss_lovasz"] = t.lambda_lovasz * lovasz_softmax(torch.cat(pl)[:, 1:17].softmax(1), torch.cat(pt) - 1,
+                                                                     ignore=-1)
         if t.lambda_depth > 0 and self.stage != "teacher":
             bins = depth_targets(batch, self.cfg.student, tuple(out["depth"].shape[-2:]))
             losses["loss_depth"] = t.lambda_depth * depth_loss(out["depth"], bins)

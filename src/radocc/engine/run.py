@@ -12,7 +12,7 @@ from torch.utils.data import DataLoader
 from radocc.data.dataset import DataConfig, OccDataset, collate
 from radocc.engine.module import OccupancyModule, predict_at_points, predict_logits, select_mask
 from radocc.metrics import LidarSegMetric, OccupancyMetric
-from radocc.models import CameraStudent, FusionTeacher, ModelConfig
+from radocc.models import FusionTeacher, ModelConfig, build_student
 from radocc.models.config import _build
 
 COLUMNS = ("others", "barrier", "bicycle", "bus", "car", "construction_vehicle", "motorcycle", "pedestrian", "traffic_cone",
@@ -49,7 +49,7 @@ def _tuples_to_lists(d):
 def build_model(cfg: ModelConfig, stage: str, state: dict | None = None, where: str = "checkpoint") -> torch.nn.Module:
     """The model of ``stage`` for ``cfg``; ``state`` must fit it key for key and shape for shape
     (mismatches are listed, at most 8 of each kind)."""
-    model = FusionTeacher(cfg) if stage == "teacher" else CameraStudent(cfg)
+    model = FusionTeacher(cfg) if stage == "teacher" else build_student(cfg)
     if state is not None:
         load_state(model, state, cfg, stage, where)
     return model.eval()
@@ -213,6 +213,9 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
 
     idx = load_index(index) if not isinstance(index, dict) else index
     bad = check_samples(OccDataset(idx, "train", dcfg, train=False))
+    if t.supervision == "sparse" or t.lambda_lovasz > 0:  # the sparse track: no lidarseg, no labels
+        bad += [(r["token"], "no lidarseg labels (the sparse track trains on them)")
+                for r in idx["splits"]["train"] if not r.get("lidarseg")]
     if bad:
         report = "\n".join(f"  {tok}: {why}" for tok, why in bad)
         if not t.skip_bad_samples:

@@ -70,6 +70,38 @@ class StudentConfig:
     """Number of decoder blocks."""
     num_classes: int = 18
     """C + 1 (free is the last class)."""
+    kind: str = "lss"
+    """``lss``: the BEVDet-style student above (dense track); ``tpv``: the TPVFormer-style student of the
+    paper's sparse track (``radocc.models.TPVStudent``, the same backbone + neck, the ``[tpv]`` table)."""
+
+
+@dataclass
+class TPVConfig:
+    """The TPVFormer-style student (``[student] kind = "tpv"``): three tri-perspective-view planes of
+    queries, image cross-attention, cross-view hybrid attention, a point decoder."""
+
+    channels: int = 64
+    """Query / plane feature channels (TPVFormer: 64 for lidarseg at R50, 128 / 256 at R101)."""
+    heads: int = 4
+    """Attention heads."""
+    layers: int = 2
+    """Encoder layers; each: hybrid attention, norm, image cross-attention, norm, FFN, norm (TPVFormer: 5,
+    the last two without cross-attention)."""
+    downsample: int = 2
+    """Plane resolution = the grid's X and Y divided by this (Z kept); the planes are upsampled back
+    bilinearly for the dense output (TPVFormer: planes at the grid's 200 x 200 x 16, upsampling 1-2)."""
+    pillar_points: int = 4
+    """Reference points of each query along its plane's missing axis for the image cross-attention
+    (TPVFormer: 4 for the top plane; the side planes use 32 over 16 anchors)."""
+    points: int = 8
+    """Sampling points per head in the image cross-attention (a multiple of ``pillar_points``)."""
+    hybrid_points: int = 4
+    """Sampling points per head and plane in the cross-view hybrid attention; 0 switches it off (the
+    lighter substitute: planes interact only through the point decoder)."""
+    ffn_channels: int = 128
+    """Hidden channels of each layer's feed-forward network."""
+    hidden_channels: int = 128
+    """Hidden channels of the point decoder's MLP (TPVFormer: 2 x channels, Softplus)."""
 
 
 @dataclass
@@ -233,6 +265,9 @@ class TrainConfig:
     """Exponential moving average of the weights (Lightning's ``EMAWeightAveraging``), evaluated and
     saved in place of the raw weights; 0 = off. The authors use MEGVII's EMA (0.999 over ~21k
     iterations); a 400-step run needs a shorter memory (e.g. 0.95) to average the same share of the run."""
+    lambda_lovasz: float = 0.0
+    """Lovasz-softmax on the TPV student's logits at the keyframe's lidarseg points (TPVFormer's
+    lidarseg recipe: voxel CE + point Lovasz, weight 1; the 16 classes, 'others' ignored); 0 = off."""
     lambda_depth: float = 0.0
     """The student's depth supervision from LiDAR (BEVDet/BEVDepth): binary cross-entropy between each
     feature pixel's depth distribution and the one-hot bin of the nearest keyframe point projected
@@ -258,6 +293,7 @@ class ModelConfig:
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    tpv: TPVConfig = field(default_factory=TPVConfig)
 
 
 def _build(cls, data: dict, where: str):
@@ -271,7 +307,7 @@ def _build(cls, data: dict, where: str):
     for name, value in data.items():
         f = fields[name]
         sub = {"grid": GridConfig, "student": StudentConfig, "teacher": TeacherConfig, "train": TrainConfig,
-               "pretrain": PretrainConfig}.get(name) if cls is ModelConfig else None
+               "pretrain": PretrainConfig, "tpv": TPVConfig}.get(name) if cls is ModelConfig else None
         if sub is not None:
             kwargs[name] = _build(sub, value, f"{where}.{name}")
             continue
