@@ -49,8 +49,7 @@ def test_point_lovasz_is_added_to_the_voxel_cross_entropy(tiny_world):
 def test_sparse_track_teacher_tpv_baseline_and_radocc_train_and_evaluate(tiny_world, tmp_path):
     index = str(tiny_world / "index.json")
     cfg = _cfg()
-    tcfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lambda_lovasz=0.0))  # the teacher: voxel CE on points
-    t_ckpt = train(tcfg, index, "teacher", tmp_path / "teacher", progress=False)
+    t_ckpt = train(cfg, index, "teacher", tmp_path / "teacher", progress=False)  # voxel CE on the points; no Lovasz
     b_ckpt = train(cfg, index, "baseline", tmp_path / "tpv", progress=False)
     d_ckpt = train(cfg, index, "distill", tmp_path / "tpv_radocc", teacher_ckpt=str(t_ckpt), progress=False)
     rows = list(csv.DictReader(open(next((tmp_path / "tpv_radocc").rglob("metrics.csv")))))

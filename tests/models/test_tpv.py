@@ -97,3 +97,20 @@ def test_bad_tpv_configs_are_refused():
         build_student(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, kind="bevformer")))
     with pytest.raises(ValueError, match="history"):
         TPVStudent(cfg)(**_inputs(), history_images=torch.zeros(1, 1, 6, 3, 64, 96))
+
+
+def test_onnx_export_of_the_tpv_student_equals_pytorch(tmp_path):
+    import numpy as np
+    import onnxruntime as ort
+
+    from radocc.models.export import export_student
+
+    torch.manual_seed(0)
+    m = TPVStudent(_cfg()).eval()
+    K, T = nuscenes_rig(64, 96)
+    path = export_student(m, K, T, tmp_path / "tpv.onnx")
+    x = torch.randn(1, 6, 3, 64, 96)
+    with torch.no_grad():
+        ref = m(x, K[None], T[None], torch.eye(3).expand(1, 6, 3, 3), torch.eye(4)[None])["logits"].numpy()
+    out = ort.InferenceSession(str(path)).run(None, {"images": x.numpy()})[0]
+    assert out.shape == ref.shape and np.abs(out - ref).max() < 1e-4

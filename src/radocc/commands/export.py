@@ -6,11 +6,11 @@ import argparse
 
 def run(args: argparse.Namespace) -> int:
     from radocc.data.cameras import nuscenes_rig
-    from radocc.models import CameraStudent, load_config
+    from radocc.models import build_student, load_config
     from radocc.models.export import export_student
 
     cfg = load_config(args.config)
-    student = CameraStudent(cfg)
+    student = build_student(cfg)
     if args.ckpt:
         from radocc.models.layers import load_weights
 

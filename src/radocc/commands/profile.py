@@ -14,7 +14,7 @@ def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | 
 
     from radocc.data.cameras import nuscenes_rig
     from radocc.distill import RenderedDistillation
-    from radocc.models import CameraStudent, FusionTeacher, load_config
+    from radocc.models import FusionTeacher, build_student, load_config
 
     if threads:
         torch.set_num_threads(threads)
@@ -32,7 +32,7 @@ def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | 
            + torch.tensor([grid.lower[0], grid.lower[1], -1.0, 0.0, 0.0])]
     target = torch.randint(0, 18, (1, *grid.shape))
     seg = torch.zeros(1, 6, h, w, dtype=torch.long)
-    student, teacher = CameraStudent(cfg), FusionTeacher(cfg)
+    student, teacher = build_student(cfg), FusionTeacher(cfg)
     distill = RenderedDistillation(grid, num_rays=num_rays)
 
     def timed(fn):
@@ -90,7 +90,7 @@ def top_ops(config: str, limit: int = 12, threads: int | None = None) -> str:
     from torch.profiler import ProfilerActivity, profile as torch_profile
 
     from radocc.data.cameras import nuscenes_rig
-    from radocc.models import CameraStudent, load_config
+    from radocc.models import build_student, load_config
 
     if threads:
         torch.set_num_threads(threads)
@@ -104,7 +104,7 @@ def top_ops(config: str, limit: int = 12, threads: int | None = None) -> str:
         k = cfg.student.history
         inp.update(history_images=torch.randn(1, k, 6, 3, h, w), history_poses=torch.eye(4).expand(1, k, 4, 4).clone())
     target = torch.randint(0, 18, (1, *grid.shape))
-    student = CameraStudent(cfg).train()
+    student = build_student(cfg).train()
 
     def step():
         F.cross_entropy(student(**inp)["logits"], target).backward()

@@ -173,9 +173,9 @@ class OccupancyModule(L.LightningModule):
         if stage != "teacher" and cfg.student.kind == "tpv" and t.lambda_depth > 0:
             raise ValueError("[train] lambda_depth supervises the LSS lift's depth distribution; the TPV student has "
                              "none (set lambda_depth = 0)")
-        if t.lambda_lovasz > 0 and (stage == "teacher" or cfg.student.kind != "tpv"):
+        if t.lambda_lovasz > 0 and stage != "teacher" and cfg.student.kind != "tpv":
             raise ValueError("[train] lambda_lovasz is the TPV student's point loss (TPVFormer's Lovasz-softmax on the "
-                             "lidarseg points); this run trains a " + ("teacher" if stage == "teacher" else "dense student"))
+                             "lidarseg points); this student (kind = lss) decodes no points")
         if t.ray_pixels not in RAY_PIXELS:
             raise ValueError(f"[train] ray_pixels must be one of {RAY_PIXELS}, got {t.ray_pixels!r}")
         if stage == "distill":
@@ -198,7 +198,7 @@ class OccupancyModule(L.LightningModule):
     def forward(self, batch: dict) -> dict:
         if self.stage == "teacher":
             return self.model(batch["points"], **camera_inputs(batch))
-        if self.cfg.train.lambda_lovasz > 0:  # the TPV student decodes the lidarseg points too
+        if self.cfg.train.lambda_lovasz > 0:  # the TPV student decodes the lidarseg points too (a student-only term)
             return self.model(**camera_inputs(batch), points=batch["lidarseg_points"])
         return self.model(**camera_inputs(batch))
 
@@ -214,7 +214,7 @@ class OccupancyModule(L.LightningModule):
         else:
             target, mask = batch["semantics"], select_mask(batch, t.loss_mask)
         losses = {"loss_occ": occupancy_loss(out["logits"], target, mask, weight)}
-        if t.lambda_lovasz > 0:
+        if t.lambda_lovasz > 0 and self.stage != "teacher":
             pl = [lg[inside] for lg, inside in zip(out["point_logits"], out["point_inside"])]
             pt = [lb.to(self.device)[inside] for lb, inside in zip(batch["lidarseg_labels"], out["point_inside"])]
             losses["loss_lovasz"] = t.lambda_lovasz * lovasz_softmax(torch.cat(pl)[:, 1:17].softmax(1), torch.cat(pt) - 1,

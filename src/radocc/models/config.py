@@ -267,7 +267,8 @@ class TrainConfig:
     iterations); a 400-step run needs a shorter memory (e.g. 0.95) to average the same share of the run."""
     lambda_lovasz: float = 0.0
     """Lovasz-softmax on the TPV student's logits at the keyframe's lidarseg points (TPVFormer's
-    lidarseg recipe: voxel CE + point Lovasz, weight 1; the 16 classes, 'others' ignored); 0 = off."""
+    lidarseg recipe: voxel CE + point Lovasz, weight 1; the 16 classes, 'others' ignored); 0 = off. A
+    student term: a teacher trained from the same preset ignores it."""
     lambda_depth: float = 0.0
     """The student's depth supervision from LiDAR (BEVDet/BEVDepth): binary cross-entropy between each
     feature pixel's depth distribution and the one-hot bin of the nearest keyframe point projected

@@ -65,18 +65,41 @@ class DeployedStudent(nn.Module):
         return s.decoder(s.encoder(vol))
 
 
-def export_student(student: CameraStudent, K: Tensor, cam2ego: Tensor, out: str | Path, fmt: str = "onnx") -> Path:
+class DeployedTPVStudent(nn.Module):
+    """The TPV student with its rig baked in: the reference points' projections are constants,
+    ``forward(images (1, N, 3, H, W)) -> logits`` (the dense volume at the voxel centres)."""
+
+    def __init__(self, student, K: Tensor, cam2ego: Tensor, img_aug: Tensor | None = None) -> None:
+        super().__init__()
+        self.s = student.eval()
+        n = K.shape[0]
+        img_aug = torch.eye(3).expand(n, 3, 3) if img_aug is None else img_aug
+        with torch.no_grad():
+            ref, hit = student.reference_pixels(K[None], cam2ego[None], img_aug[None], torch.eye(4)[None])
+        self.register_buffer("ref", ref)
+        self.register_buffer("hit", hit)
+
+    def forward(self, images: Tensor) -> Tensor:
+        s = self.s
+        fused = s.dense(s.planes(images, None, None, None, None, refs=(self.ref, self.hit)))
+        return s.decode(fused.permute(0, 2, 3, 4, 1)).permute(0, 4, 1, 2, 3)
+
+
+def export_student(student, K: Tensor, cam2ego: Tensor, out: str | Path, fmt: str = "onnx") -> Path:
     """Write the deployed student as ONNX (``fmt="onnx"``) or a ``torch.export`` program (``"pt2"``).
 
     Args:
-        student: the camera-only student (no history frames); K (N, 3, 3), cam2ego (N, 4, 4): the rig.
+        student: the camera-only student (``CameraStudent`` without history frames, or ``TPVStudent``);
+            K (N, 3, 3), cam2ego (N, 4, 4): the rig.
         out: the file to write. Returns its path.
     """
     if fmt not in ("onnx", "pt2"):
         raise ValueError(f"format must be 'onnx' or 'pt2', got {fmt!r}")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    model = DeployedStudent(student, K, cam2ego).eval()
+    from radocc.models.tpv import TPVStudent
+
+    model = (DeployedTPVStudent if isinstance(student, TPVStudent) else DeployedStudent)(student, K, cam2ego).eval()
     h, w = student.image_size
     example = torch.randn(1, K.shape[0], 3, h, w)
     with torch.no_grad():

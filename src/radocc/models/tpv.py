@@ -139,12 +139,15 @@ class TPVStudent(nn.Module):
         f = self.input_proj(self.neck(*self.backbone(images.flatten(0, 1))))
         return f.view(b, n, *f.shape[1:])
 
-    def planes(self, images: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor) -> dict[str, Tensor]:
-        """The three plane maps after the encoder: {"xy": (B, C, X', Y'), "yz": (B, C, Y', Z), "zx": (B, C, Z, X')}."""
+    def planes(self, images: Tensor, K: Tensor | None, cam2ego: Tensor | None, img_aug: Tensor | None, bda: Tensor | None,
+               refs: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
+        """The three plane maps after the encoder: {"xy": (B, C, X', Y'), "yz": (B, C, Y', Z), "zx": (B, C, Z, X')}.
+        ``refs``: ``reference_pixels``' output computed beforehand (a fixed rig: export); then the
+        camera arguments are not used."""
         feats = self.image_features(images)
         b, n, c, h, w = feats.shape
         q = torch.cat([self.queries[k] for k in ("xy", "yz", "zx")])[None].expand(b, -1, -1)  # (B, Q, C)
-        ref, hit = self.reference_pixels(K, cam2ego, img_aug, bda)
+        ref, hit = refs if refs is not None else self.reference_pixels(K, cam2ego, img_aug, bda)
         nq = q.shape[1]
         value = feats.flatten(3).transpose(2, 3).reshape(b * n, h * w, c)
         ref_bn = ref.reshape(b * n, nq, ref.shape[3], 2)
