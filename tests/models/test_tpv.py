@@ -87,6 +87,23 @@ def test_untrained_tpv_student_starts_at_the_free_prior_and_every_parameter_lear
     assert dead == []
 
 
+def test_rebatched_cross_attention_equals_the_masked_reference():
+    """Each camera attending from its visible queries only (the fast path) gives the planes that
+    attending from every query with a mask gives, forward and backward."""
+    torch.manual_seed(0)
+    m = TPVStudent(_cfg(layers=2)).double()
+    inp = {k: v.double() for k, v in _inputs(b=2, aug=True).items()}
+    outs = []
+    for rebatch in (True, False):
+        m.rebatch = rebatch
+        m.zero_grad()
+        planes = m.planes(**inp)
+        sum((v * torch.linspace(-1, 1, v.numel(), dtype=v.dtype).view_as(v)).sum() for v in planes.values()).backward()
+        outs.append(([planes[k] for k in planes], [p.grad.clone() for p in m.parameters() if p.grad is not None]))
+    for a, b in zip(outs[0][0] + outs[0][1], outs[1][0] + outs[1][1]):
+        assert torch.allclose(a, b, atol=1e-10)
+
+
 def test_bad_tpv_configs_are_refused():
     with pytest.raises(ValueError, match="downsample"):
         TPVStudent(_cfg(downsample=3))

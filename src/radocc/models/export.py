@@ -78,11 +78,11 @@ class DeployedTPVStudent(nn.Module):
             ref, hit = student.reference_pixels(K[None], cam2ego[None], img_aug[None], torch.eye(4)[None])
         self.register_buffer("ref", ref)
         self.register_buffer("hit", hit)
+        student.rebatch = False  # the masked path: static shapes for torch.export (the same result, tested)
 
     def forward(self, images: Tensor) -> Tensor:
         s = self.s
-        fused = s.dense(s.planes(images, None, None, None, None, refs=(self.ref, self.hit)))
-        return s.decode(fused.permute(0, 2, 3, 4, 1)).permute(0, 4, 1, 2, 3)
+        return s.dense_logits(s.planes(images, None, None, None, None, refs=(self.ref, self.hit)))[0]
 
 
 def export_student(student, K: Tensor, cam2ego: Tensor, out: str | Path, fmt: str = "onnx") -> Path:

@@ -78,6 +78,9 @@ class TPVStudent(nn.Module):
         self.pillar_points, self.hybrid_points = t.pillar_points, t.hybrid_points
         self.feature_channels = c
         self.history = 0
+        self.rebatch = True
+        """Cross-attention from each camera's visible queries only (False: every query, masked; the
+        same result, kept as the reference the fast path is tested against)."""
 
     # -- geometry ---------------------------------------------------------------------------------
     def plane_points(self, device=None, dtype=torch.float32, r: int | None = None) -> dict[str, Tensor]:
@@ -155,22 +158,50 @@ class TPVStudent(nn.Module):
         sizes = [a * bb for a, bb in self.plane_shapes.values()]
         shapes = list(self.plane_shapes.values())
         href = self._hybrid_refs(b, q.device, q.dtype) if self.hybrid_points else None
+        # each camera attends only from the queries it sees (TPVFormer's re-batching): their indices,
+        # padded to the largest count with a masked dummy
+        hit_bn = hit.reshape(b * n, nq)
+        vis = hit_bn.sum(1)
+        top = int(vis.max()) if self.rebatch else nq
+        if self.rebatch:
+            order = torch.argsort((~hit_bn).to(torch.int8), dim=1, stable=True)[:, :top]  # visible first
+            keep = torch.arange(top, device=q.device)[None] < vis[:, None]  # (BN, top)
+            ref_sel = torch.gather(ref_bn, 1, order[..., None, None].expand(-1, -1, *ref_bn.shape[2:]))
+        else:
+            order = torch.arange(nq, device=q.device)[None].expand(b * n, -1)
+            keep, ref_sel = hit_bn, ref_bn
+        batch_of = torch.arange(b, device=q.device).repeat_interleave(n)  # (BN,)
         for layer in self.layers:
             if layer.hybrid is not None:
                 maps = q  # the planes' current features as 3 levels, row-major: the queries' own order
                 q = layer.norms[0](q + layer.hybrid(q, maps, shapes, href))
-            qc = q[:, None].expand(b, n, nq, c).reshape(b * n, nq, c)
-            cross = layer.cross(qc, value, [(h, w)], ref_bn, key_mask=hit.reshape(b * n, nq)).view(b, n, nq, c)
-            q = layer.norms[1](q + cross.sum(1) / count[..., None])
+            qc = q[batch_of[:, None], order]  # (BN, top, C)
+            cross = layer.cross(qc, value, [(h, w)], ref_sel, key_mask=keep)  # (BN, top, C), 0 where padded
+            acc = q.new_zeros(b, nq, c).index_put_((batch_of[:, None].expand_as(order), order), cross, accumulate=True)
+            q = layer.norms[1](q + acc / count[..., None])
             q = layer.norms[2](q + layer.ffn(q))
         out = {}
         for (name, (a, bb)), part in zip(self.plane_shapes.items(), q.split(sizes, dim=1)):
             out[name] = part.transpose(1, 2).reshape(b, c, a, bb)
         return out
 
+    def _head(self) -> tuple[Tensor, Tensor]:
+        """The decoder's second Linear and the classifier are linear in a row: one (C+1, hidden) map."""
+        _, _, second = self.decoder
+        return self.classifier.weight @ second.weight, self.classifier.weight @ second.bias + self.classifier.bias
+
     def decode(self, fused: Tensor) -> Tensor:
-        """(..., C) summed plane features -> (..., C+1) logits."""
-        return self.classifier(self.decoder(fused))
+        """(..., C) summed plane features -> (..., C+1) logits: Linear, Softplus, Linear, classifier (the
+        last two as one product, ``_head``)."""
+        w, b = self._head()
+        return F.linear(F.softplus(self.decoder[0](fused)), w, b)
+
+    def dense_logits(self, planes: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """``decode`` at every voxel centre: logits (B, C+1, X, Y, Z) and the summed features
+        (B, C, X, Y, Z) they decode. (Moving the first Linear before the upsampling, which is exact
+        too, was measured slower here: the broadcast sum then runs at the hidden width.)"""
+        fused = self.dense(planes)
+        return self.decode(fused.permute(0, 2, 3, 4, 1)).permute(0, 4, 1, 2, 3).contiguous(), fused
 
     def dense(self, planes: dict[str, Tensor]) -> Tensor:
         """Summed plane features at every voxel centre (B, C, X, Y, Z): each plane upsampled bilinearly
@@ -202,8 +233,7 @@ class TPVStudent(nn.Module):
         if history_images is not None:
             raise ValueError("the TPV student takes no history frames (TPVFormer is single-frame)")
         planes = self.planes(images, K, cam2ego, img_aug, bda)
-        fused = self.dense(planes)  # (B, C, X, Y, Z)
-        logits = self.decode(fused.permute(0, 2, 3, 4, 1)).permute(0, 4, 1, 2, 3).contiguous()
+        logits, fused = self.dense_logits(planes)
         out = {"logits": logits, "features": fused, "depth": None}
         if points is not None:
             pl, pin = [], []
