@@ -9,8 +9,10 @@ import argparse
 import time
 from pathlib import Path
 
-# Minutes each stage took on the 2-core development machine (Xeon 2.0 GHz, docs/results.md, "study").
-STAGE_MINUTES = {"world": 13.0, "pretrain": 7.0, "teacher": 12.0, "baseline": 9.0, "distill": 25.0}
+# Minutes each stage takes on the 2-core development machine (Xeon 2.0 GHz; docs/results.md, "The study
+# regime"): the world 13.2, pretraining 3.9, the teacher 800 steps at 1.33 s, a baseline 800 at 0.95 s
+# (+ evaluation), a distilled student (the paper's recipe) about 1.6 s a step.
+STAGE_MINUTES = {"world": 13.0, "pretrain": 4.0, "teacher": 18.0, "baseline": 13.0, "distill": 22.0}
 
 
 def run(args: argparse.Namespace) -> int:
