@@ -189,3 +189,29 @@ def test_pretrain_variants_share_one_pretraining_per_backbone(tmp_path):
     bad.write_text('[variants.x]\nstage = "baseline"\npretrain = { stpes = 3 }\n')
     with pytest.raises(ValueError, match=r"variants.x.pretrain: unknown field\(s\) \['stpes'\]"):
         load_variants(bad)
+
+
+@pytest.mark.slow
+def test_study_pretrains_once_for_the_teacher_and_every_student(world, tmp_path, capsys):
+    """`radocc study` (= `radocc ablate --pretrain` on the study world): one pretraining, loaded by the
+    teacher's camera branch and by each student; a second sitting trains nothing."""
+    from radocc.cli import main
+    from radocc.engine.run import load_checkpoint
+
+    cfg = tmp_path / "study.toml"
+    cfg.write_text((VARIANTS.parent / "study.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
+                   .replace("num_rays = 4096", "num_rays = 256") + "\n[pretrain]\nsteps = 2\nbatch_size = 2\nwarmup_iters = 1\n")
+    out = tmp_path / "study"
+    argv = ["study", "--world", str(world), "--out", str(out), "--config", str(cfg), "--variants", "baseline",
+            "--seeds", "0", "--steps", "2", "--quiet"]
+    assert main(argv) == 0
+    first = capsys.readouterr().out
+    assert "about" in first.splitlines()[0] and "min on a 2-core CPU" in first.splitlines()[0]
+    (pre,) = list((out / "pretrain").glob("*/last.ckpt"))
+    tcfg, _, _ = load_checkpoint(out / "teacher" / "last.ckpt")
+    scfg, _, _ = load_checkpoint(out / "runs" / "baseline-s0" / "last.ckpt")
+    assert tcfg.teacher.pretrained == str(pre) and scfg.student.pretrained == str(pre)
+    assert scfg.student.decoder == "bev_unet" and scfg.student.neck_stride == 8
+    assert main(argv) == 0
+    second = capsys.readouterr().out
+    assert "baseline seed 0: cached" in second and "training" not in second and "pretraining" not in second
