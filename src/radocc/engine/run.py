@@ -88,13 +88,13 @@ def steps_for_epochs(samples: int, epochs: int, batch_size: int, world: int) -> 
     return epochs * per_epoch
 
 
-def check_samples(dataset) -> list[tuple[str, str]]:
+def check_samples(dataset, progress: bool = True) -> list[tuple[str, str]]:
     """Load every sample of ``dataset`` once; ``[(sample token, reason)]`` for those that fail (the
     reason names the file). Training runs this first so it never trains on a bad sample silently."""
     from tqdm import tqdm
 
     bad = []
-    for i in tqdm(range(len(dataset)), desc="checking samples", leave=False, disable=len(dataset) < 50):
+    for i in tqdm(range(len(dataset)), desc="checking samples", leave=False, disable=not progress or len(dataset) < 50):
         try:
             dataset[i]
         except (ValueError, FileNotFoundError) as err:
@@ -212,7 +212,7 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
     from radocc.data.index import load_index
 
     idx = load_index(index) if not isinstance(index, dict) else index
-    bad = check_samples(OccDataset(idx, "train", dcfg, train=False))
+    bad = check_samples(OccDataset(idx, "train", dcfg, train=False), progress=progress)
     if t.supervision == "sparse" or t.lambda_lovasz > 0:  # the sparse track: no lidarseg, no labels
         bad += [(r["token"], "no lidarseg labels (the sparse track trains on them)")
                 for r in idx["splits"]["train"] if not r.get("lidarseg")]
