@@ -131,3 +131,15 @@ def test_onnx_export_of_the_tpv_student_equals_pytorch(tmp_path):
         ref = m(x, K[None], T[None], torch.eye(3).expand(1, 6, 3, 3), torch.eye(4)[None])["logits"].numpy()
     out = ort.InferenceSession(str(path)).run(None, {"images": x.numpy()})[0]
     assert out.shape == ref.shape and np.abs(out - ref).max() < 1e-4
+
+
+def test_a_tpv_checkpoint_where_a_dense_student_is_expected_gets_one_clear_message():
+    from radocc.engine.run import load_state
+    from radocc.models import CameraStudent
+
+    cfg = _cfg()
+    tpv, dense = TPVStudent(cfg), CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, kind="lss")))
+    with pytest.raises(ValueError, match=r'x.ckpt holds a TPV \(sparse-track\) student.s weights; this baseline model is a dense'):
+        load_state(dense, tpv.state_dict(), cfg, "baseline", "x.ckpt")
+    with pytest.raises(ValueError, match=r'holds a dense \(LSS\) student.s weights; this distill model is a TPV'):
+        load_state(tpv, dense.state_dict(), cfg, "distill", "y.ckpt")

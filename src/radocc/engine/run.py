@@ -59,6 +59,11 @@ def load_state(model: torch.nn.Module, state: dict, cfg: ModelConfig, stage: str
     """Load ``state`` into ``model`` key for key and shape for shape, or raise listing the mismatches."""
     from radocc.models.layers import state_mismatches
 
+    kinds = ["tpv" if any(k.startswith("queries.") for k in sd) else "lss" for sd in (state, model.state_dict())]
+    if stage != "teacher" and kinds[0] != kinds[1]:
+        name = {"tpv": "TPV (sparse-track)", "lss": "dense (LSS)"}
+        raise ValueError(f"{where} holds a {name[kinds[0]]} student's weights; this {stage} model is a {name[kinds[1]]} "
+                         f"student ([student] kind = \"{kinds[1]}\"): use a config with kind = \"{kinds[0]}\"")
     parts = state_mismatches(model.state_dict(), state)
     if parts:
         raise ValueError(f"{where} does not fit the {stage} model of its config ({cfg.student.num_classes} classes, "
