@@ -8,18 +8,16 @@ import statistics
 import time
 
 
-def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | None = None) -> list[dict]:
+def _inputs(config: str, threads: int | None):
+    """The preset's config and random camera inputs of its size (batch 1, the nuScenes-like rig)."""
     import torch
-    import torch.nn.functional as F
 
     from radocc.data.cameras import nuscenes_rig
-    from radocc.distill import RenderedDistillation
-    from radocc.models import FusionTeacher, build_student, load_config
+    from radocc.models import load_config
 
     if threads:
         torch.set_num_threads(threads)
     cfg = load_config(config)
-    grid = cfg.grid.build()
     h, w = cfg.student.image_size
     K, T = nuscenes_rig(h, w)
     k = cfg.student.history
@@ -27,6 +25,19 @@ def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | 
                bda=torch.eye(4)[None])
     if k:
         inp.update(history_images=torch.randn(1, k, 6, 3, h, w), history_poses=torch.eye(4).expand(1, k, 4, 4).clone())
+    return cfg, inp
+
+
+def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | None = None) -> list[dict]:
+    import torch
+    import torch.nn.functional as F
+
+    from radocc.distill import RenderedDistillation
+    from radocc.models import FusionTeacher, build_student
+
+    cfg, inp = _inputs(config, threads)
+    grid = cfg.grid.build()
+    h, w = cfg.student.image_size
     n_pts = 30000
     pts = [torch.rand(n_pts, 5) * torch.tensor([grid.upper[0] - grid.lower[0], grid.upper[1] - grid.lower[1], 4.0, 255.0, 0.0])
            + torch.tensor([grid.lower[0], grid.lower[1], -1.0, 0.0, 0.0])]
@@ -89,21 +100,10 @@ def top_ops(config: str, limit: int = 12, threads: int | None = None) -> str:
     import torch.nn.functional as F
     from torch.profiler import ProfilerActivity, profile as torch_profile
 
-    from radocc.data.cameras import nuscenes_rig
-    from radocc.models import build_student, load_config
+    from radocc.models import build_student
 
-    if threads:
-        torch.set_num_threads(threads)
-    cfg = load_config(config)
-    grid = cfg.grid.build()
-    h, w = cfg.student.image_size
-    K, T = nuscenes_rig(h, w)
-    inp = dict(images=torch.randn(1, 6, 3, h, w), K=K[None], cam2ego=T[None], img_aug=torch.eye(3).expand(1, 6, 3, 3).clone(),
-               bda=torch.eye(4)[None])
-    if cfg.student.history:
-        k = cfg.student.history
-        inp.update(history_images=torch.randn(1, k, 6, 3, h, w), history_poses=torch.eye(4).expand(1, k, 4, 4).clone())
-    target = torch.randint(0, 18, (1, *grid.shape))
+    cfg, inp = _inputs(config, threads)
+    target = torch.randint(0, 18, (1, *cfg.grid.build().shape))
     student = build_student(cfg).train()
 
     def step():

@@ -1,0 +1,27 @@
+"""`radocc profile`: presets side by side in one run, top operators, JSON."""
+import json
+from pathlib import Path
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def _small(tmp_path, name):
+    text = (CONFIGS / f"{name}.toml").read_text().replace("image_size = [64, 176]", "image_size = [32, 88]")
+    text = text.replace("lower = [-20.0, -20.0, -1.0]", "lower = [-8.0, -8.0, -1.0]").replace(
+        "upper = [20.0, 20.0, 5.4]", "upper = [8.0, 8.0, 2.2]")
+    p = tmp_path / f"{name}.toml"
+    p.write_text(text)
+    return str(p)
+
+
+def test_profile_measures_presets_side_by_side(tmp_path, capsys):
+    from radocc.cli import main
+
+    a, b = _small(tmp_path, "study"), _small(tmp_path, "tpv_tiny")
+    assert main(["profile", "--config", f"{a},{b}", "--repeats", "1", "--rays", "256", "--ops", "3", "--json"]) == 0
+    out = capsys.readouterr().out
+    rows = json.loads(out.strip().splitlines()[-1])
+    assert set(rows) == {a, b} and all(len(r) == 3 for r in rows.values())
+    ratio = rows[b][0]["train_s"] / rows[a][0]["train_s"]
+    assert f"({ratio:.2f}x {a})" in out  # the side-by-side line: each student step against the first preset's
+    assert out.count("top operators (torch.profiler, 3 steps)") == 2 and "Self CPU" in out
