@@ -303,6 +303,19 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str) -> tuple[
     return "\n".join(lines) + "\n", out
 
 
+def variant_names(spec: str, variants: dict, groups: dict) -> list[str]:
+    """Comma-separated variant and group names -> the variants, groups expanded, each once, in order;
+    unknown names stop the command."""
+    names = []
+    for item in spec.split(","):
+        item = item.strip()
+        names += groups[item] if item in groups else [item]
+    unknown = [n for n in names if n not in variants]
+    if unknown:
+        raise SystemExit(f"unknown variant(s) {unknown}; known: {sorted(variants)}; groups: {sorted(groups)}")
+    return list(dict.fromkeys(names))
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -310,15 +323,9 @@ def run(args: argparse.Namespace) -> int:
     from radocc.models import load_config
 
     variants, groups = load_variants(args.variants_file)
-    names = []
-    for item in args.variants.split(","):
-        item = item.strip()
-        names += groups[item] if item in groups else [item]
-    unknown = [n for n in names if n not in variants]
-    if unknown:
-        raise SystemExit(f"unknown variant(s) {unknown}; known: {sorted(variants)}; groups: {sorted(groups)}")
-    names = list(dict.fromkeys(names))
-    if getattr(args, "pretrain", False):  # every student (and the teacher's camera branch) from `radocc pretrain`
+    names = variant_names(args.variants, variants, groups)
+    pretrained = getattr(args, "pretrain", False)
+    if pretrained:  # every student (and the teacher's camera branch) from `radocc pretrain`
         variants = {n: dict(v, pretrain=v.get("pretrain", True)) for n, v in variants.items()}
     seeds = [int(s) for s in args.seeds.split(",")]
     world, out = Path(args.world), Path(args.out)
@@ -332,7 +339,7 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     if not _done(teacher, 1):
         tcfg = dataclasses.replace(base, train=dataclasses.replace(base.train, max_steps=steps, seed=0))
-        if getattr(args, "pretrain", False):
+        if pretrained:
             pre = ensure_pretrain(base, {"pretrain": True}, world, out, progress=not args.quiet)
             tcfg = dataclasses.replace(tcfg, teacher=dataclasses.replace(tcfg.teacher, pretrained=str(pre)))
         print(f"training the shared teacher ({steps} steps) -> {teacher}", flush=True)

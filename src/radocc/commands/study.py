@@ -23,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     world = Path(args.world) if args.world else out / "world"
     variants, groups = ablate.load_variants(args.variants_file)
-    names = [n for item in args.variants.split(",") for n in (groups.get(item.strip()) or [item.strip()])]
+    names = ablate.variant_names(args.variants, variants, groups)
     seeds = args.seeds.split(",")
     todo = []
     if not (world / VERSION / "scene.json").exists():
@@ -31,8 +31,7 @@ def run(args: argparse.Namespace) -> int:
     if not (out / "teacher" / "last.ckpt").exists():
         todo += [("pretrain", 1), ("teacher", 1)]
     runs = [(n, s) for n in names for s in seeds if not (out / "runs" / f"{n}-s{s}" / "last.ckpt").exists()]
-    kinds = [variants[n]["stage"] if n in variants else "baseline" for n, _ in runs]
-    todo += [(k if k in STAGE_MINUTES else "distill", 1) for k in kinds]
+    todo += [("distill" if variants[n]["stage"] == "distill" else "baseline", 1) for n, _ in runs]
     est = sum(STAGE_MINUTES[k] * n for k, n in todo)
     print(f"radocc study: {len(names)} variant(s) x {len(seeds)} seed(s) in {out}; about {est:.0f} min on a 2-core CPU "
           f"for what is not cached ({', '.join(k for k, _ in todo) or 'nothing'})", flush=True)

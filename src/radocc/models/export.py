@@ -78,7 +78,6 @@ class DeployedTPVStudent(nn.Module):
             ref, hit = student.reference_pixels(K[None], cam2ego[None], img_aug[None], torch.eye(4)[None])
         self.register_buffer("ref", ref)
         self.register_buffer("hit", hit)
-        student.rebatch = False  # the masked path: static shapes for torch.export (the same result, tested)
 
     def forward(self, images: Tensor) -> Tensor:
         s = self.s

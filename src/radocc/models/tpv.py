@@ -146,7 +146,7 @@ class TPVStudent(nn.Module):
                refs: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
         """The three plane maps after the encoder: {"xy": (B, C, X', Y'), "yz": (B, C, Y', Z), "zx": (B, C, Z, X')}.
         ``refs``: ``reference_pixels``' output computed beforehand (a fixed rig: export); then the
-        camera arguments are not used."""
+        camera arguments are not used, and the masked path runs (static shapes for torch.export)."""
         feats = self.image_features(images)
         b, n, c, h, w = feats.shape
         q = torch.cat([self.queries[k] for k in ("xy", "yz", "zx")])[None].expand(b, -1, -1)  # (B, Q, C)
@@ -162,8 +162,9 @@ class TPVStudent(nn.Module):
         # padded to the largest count with a masked dummy
         hit_bn = hit.reshape(b * n, nq)
         vis = hit_bn.sum(1)
-        top = int(vis.max()) if self.rebatch else nq
-        if self.rebatch:
+        rebatch = self.rebatch and refs is None
+        top = int(vis.max()) if rebatch else nq
+        if rebatch:
             order = torch.argsort((~hit_bn).to(torch.int8), dim=1, stable=True)[:, :top]  # visible first
             keep = torch.arange(top, device=q.device)[None] < vis[:, None]  # (BN, top)
             ref_sel = torch.gather(ref_bn, 1, order[..., None, None].expand(-1, -1, *ref_bn.shape[2:]))
