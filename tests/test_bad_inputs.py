@@ -231,6 +231,9 @@ def test_index_missing_corrupt_or_without_the_split(world, tmp_path):
     bad.write_text("{ not json")
     with pytest.raises(ValueError, match="not a radocc index"):
         load_index(bad)
+    assert load_index(world) == load_index(world / "index.json")  # a world folder means its index.json
+    with pytest.raises(FileNotFoundError, match="a folder without index.json"):
+        load_index(tmp_path)
     cfg = DataConfig(grid=GRID, input_size=(32, 88))
     with pytest.raises(ValueError, match=r"split 'tset' not in the index \(has \['train', 'val'\]\)"):
         OccDataset(str(world / "index.json"), "tset", cfg)

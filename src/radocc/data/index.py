@@ -131,6 +131,11 @@ def _sample_record(nusc, sample, scene, root: Path, occ_root: Path, lidarseg_of:
 
 def load_index(path: str | Path) -> dict:
     path = Path(path)
+    if path.is_dir():  # a world / data root: its index.json
+        if not (path / "index.json").is_file():
+            raise FileNotFoundError(f"{path}: a folder without index.json (build it with `radocc prepare`, "
+                                    f"or pass the index file itself)")
+        path = path / "index.json"
     if not path.exists():
         raise FileNotFoundError(f"{path}: index not found (build it with `radocc prepare`)")
     try:
