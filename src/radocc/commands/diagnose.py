@@ -11,10 +11,12 @@ def run(args: argparse.Namespace) -> int:
 
     from radocc.engine.diagnose import (
         balance_table,
+        depth_table,
         class_reach,
         diagnose,
         diagnose_table,
         lift_reach,
+        lift_depth,
         lift_reach_table,
         loss_balance,
         reach_table,
@@ -53,6 +55,11 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--ckpt expects NAME=PATH, got {item!r}")
         name, path = item.split("=", 1)
         ckpts[name] = path
+    if args.depth:
+        res = lift_depth(ckpts, args.data, args.split, max_samples=args.samples)
+        print(f"the LSS lift's depth distributions against the keyframe LiDAR returns ({args.split}, {args.samples} samples)\n")
+        print(depth_table(res))
+        return _write_json(args, res)
     if args.reach:
         res = class_reach(ckpts, args.data, args.split, args.classes.split(","), max_samples=args.samples)
         print(f"voxels of each class inside mask_camera ({args.split}, {args.samples} samples): "
@@ -106,6 +113,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="with --balance: take the gradients at the student's logits (default) or at its parameters")
     p.add_argument("--reach", action="store_true",
                    help="instead: per class, the share of its voxels each model predicts right / free, and its mean probability")
+    p.add_argument("--depth", action="store_true",
+                   help="instead: how well each LSS student's lift places the LiDAR returns (depth BCE, argmax within 1 / 2 m)")
     p.add_argument("--classes", default="car,manmade,vegetation", help="with --reach: comma-separated Occ3D class names")
     p.add_argument("--lift-reach", default=None, metavar="K,K,...",
                    help="instead (no --ckpt): share of each class's voxels the student's lift reaches, per lift_upsample")

@@ -302,6 +302,71 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
     return out
 
 
+def depth_quality(probs: Tensor, bins: Tensor, depths: Tensor, step: float) -> dict[str, float]:
+    """How well an LSS lift's depth distributions place the LiDAR returns.
+
+    Args:
+        probs: (P, D) depth distribution of each feature pixel (softmax over the bins).
+        bins: (P,) target bin of each pixel (:func:`radocc.ops.depth.depth_bin_index`), -1 = no return.
+        depths: (D,) near edge of each bin (m); step: bin size (m).
+    Returns:
+        ``pixels`` with a return; ``bce`` the depth loss (:func:`radocc.engine.module.depth_loss`'s
+        value, uniform = -log(1/D) + (D-1) log(D/(D-1))); ``p_true`` mean probability of the true bin;
+        ``within_1m`` / ``within_2m`` share whose most likely bin lies within 1 / 2 m of the true one;
+        ``abs_rel`` mean |E[d] - d| / d with bin centres, d the true bin's centre.
+    """
+    fg = bins >= 0
+    p, k = probs[fg].double(), bins[fg]
+    n = int(fg.sum())
+    if n == 0:
+        return {"pixels": 0, "bce": float("nan"), "p_true": float("nan"), "within_1m": float("nan"),
+                "within_2m": float("nan"), "abs_rel": float("nan")}
+    onehot = torch.nn.functional.one_hot(k, p.shape[1]).double()
+    bce = torch.nn.functional.binary_cross_entropy(p.clamp(1e-12, 1 - 1e-12), onehot, reduction="sum") / n
+    centres = depths.double() + step / 2
+    off = (p.argmax(1) - k).abs().double() * step
+    true_d = centres[k]
+    return {"pixels": n, "bce": float(bce), "p_true": float(p.gather(1, k[:, None]).mean()),
+            "within_1m": float((off <= 1.0).double().mean()), "within_2m": float((off <= 2.0).double().mean()),
+            "abs_rel": float(((p @ centres - true_d).abs() / true_d).mean())}
+
+
+def lift_depth(ckpts: dict[str, str], index: str, split: str = "train", max_samples: int = 8) -> dict[str, dict[str, float]]:
+    """:func:`depth_quality` of each LSS student checkpoint's lift against the keyframe LiDAR returns
+    (the targets of ``lambda_depth``), on ``max_samples`` samples spread over ``split``."""
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.engine.module import camera_inputs, depth_targets
+    from radocc.engine.run import build_model, data_config, load_checkpoint
+
+    out = {}
+    for name, path in ckpts.items():
+        cfg, stage, state = load_checkpoint(path)
+        if stage == "teacher" or cfg.student.kind != "lss":
+            raise ValueError(f"{name}={path}: --depth needs an LSS student checkpoint (this one is a {stage} "
+                             f"{'' if stage == 'teacher' else cfg.student.kind + ' student'})")
+        model = build_model(cfg, stage, state, where=str(path)).eval()
+        ds = OccDataset(index, split, data_config(cfg, stage, False), train=False)
+        probs, bins = [], []
+        for i in spread(len(ds), max_samples):
+            b = collate([ds[i]])
+            with torch.no_grad():
+                d = model(**camera_inputs(b))["depth"]  # (1, N, D, h, w)
+            probs.append(d.movedim(2, -1).reshape(-1, d.shape[2]))
+            bins.append(depth_targets(b, cfg.student, tuple(d.shape[-2:])).reshape(-1))
+        s = cfg.student
+        out[name] = depth_quality(torch.cat(probs), torch.cat(bins), model.view.depths, s.depth_step)
+    return out
+
+
+def depth_table(res: dict) -> str:
+    lines = ["| model | pixels | depth BCE | p(true bin) | argmax within 1 m | within 2 m | abs rel |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, r in res.items():
+        lines.append(f"| {name} | {r['pixels']} | {r['bce']:.2f} | {r['p_true']:.3f} | {100 * r['within_1m']:.0f}% | "
+                     f"{100 * r['within_2m']:.0f}% | {r['abs_rel']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
 def lift_reach(cfg, index: str, split: str = "train", upsamples=(1, 2, 4), max_samples: int = 8) -> dict[int, dict[str, float]]:
     """Share of each class's voxels inside mask_camera that at least one frustum point of the
     student's LSS lift falls into, for each ``lift_upsample`` (depth bins and image size from ``cfg``).
