@@ -283,6 +283,31 @@ def test_learning_rate_recipe():
     assert lr_factor(400, c) == pytest.approx(10.0) and lr_factor(1000, c) == pytest.approx(0.0)
 
 
+def test_backbone_lr_mult_puts_the_image_layers_in_their_own_group():
+    from radocc.engine.module import param_groups
+    from radocc.models import CameraStudent, FusionTeacher
+
+    cfg = _cfg()
+    st = CameraStudent(cfg)
+    one = param_groups(st, 1e-3)
+    assert len(one) == 1 and all(a is b for a, b in zip(one[0]["params"], st.parameters()))  # the model's order
+    rest, image = param_groups(st, 1e-3, 0.1)
+    assert image["lr"] == pytest.approx(1e-4) and "lr" not in rest
+    image_ids = {id(p) for n, p in st.named_parameters() if n.startswith(("backbone.", "neck."))}
+    assert {id(p) for p in image["params"]} == image_ids
+    assert len(rest["params"]) + len(image["params"]) == len(list(st.parameters()))
+    te = FusionTeacher(cfg)
+    _, timage = param_groups(te, 1e-3, 0.1)
+    assert {id(p) for p in timage["params"]} == {id(p) for n, p in te.named_parameters()
+                                                 if n.startswith(("camera.backbone.", "camera.neck."))}
+    opt = torch.optim.AdamW(param_groups(st, 1e-3, 0.1), lr=1e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5)
+    assert [g["lr"] for g in opt.param_groups] == pytest.approx([5e-4, 5e-5])  # the schedule scales both
+    del sched
+    with pytest.raises(ValueError, match="backbone_lr_mult must be > 0"):
+        param_groups(st, 1e-3, 0.0)
+
+
 class NeedsUnpickling:
     """Any non-tensor class: loading it would run arbitrary unpickling code."""
 
@@ -384,6 +409,54 @@ def test_depth_supervision_adds_the_bevdet_depth_loss_on_lidar_targets(world):
     assert bins.shape == (1, 6, 4, 12) and 0.2 < float((bins >= 0).float().mean()) <= 1.0
     ref = occupancy_loss(out["logits"], batch["semantics"], select_mask(batch, "camera")) + 0.05 * depth_loss(out["depth"], bins)
     assert loss.item() == pytest.approx(ref.item(), rel=1e-5)
+
+
+def test_voxel_lovasz_is_one_minus_iou_on_hard_predictions_and_joins_the_lss_loss(world):
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.engine.module import occupancy_loss, select_mask, voxel_lovasz
+    from radocc.engine.run import data_config
+    from radocc.ops.lovasz import lovasz_softmax
+
+    # hard predictions on 2 x 2 x 1 voxels, 3 classes; the masked-out voxel is wrong and must not count
+    target = torch.tensor([0, 1, 1, 2]).view(1, 2, 2, 1)
+    pred = torch.tensor([0, 1, 2, 0]).view(1, 2, 2, 1)
+    logits = 100.0 * torch.nn.functional.one_hot(pred, 3).permute(0, 4, 1, 2, 3).double()
+    mask = torch.tensor([True, True, True, False]).view(1, 2, 2, 1)
+    # in the mask: class 0 IoU 1, class 1 IoU 1/2, class 2 absent from the labels (not averaged)
+    assert voxel_lovasz(logits, target, mask).item() == pytest.approx(((1 - 1) + (1 - 0.5)) / 2)
+    assert voxel_lovasz(logits, target).item() == pytest.approx(((1 - 0.5) + (1 - 0.5) + (1 - 0.0)) / 3)
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lambda_lovasz=0.5))
+    batch = collate([OccDataset(str(world / "index.json"), "train", data_config(cfg, "baseline", False))[0]])
+    torch.manual_seed(0)
+    m = OccupancyModule(cfg, "baseline")
+    loss = m.training_step(batch, 0)
+    out = m(batch)
+    mask = select_mask(batch, "camera")
+    sel = mask.bool()
+    ref_lov = lovasz_softmax(out["logits"].softmax(1).movedim(1, -1)[sel], batch["semantics"][sel])
+    ref = occupancy_loss(out["logits"], batch["semantics"], mask) + 0.5 * ref_lov
+    assert loss.item() == pytest.approx(ref.item(), rel=1e-5)
+
+
+def test_depth_quality_by_hand():
+    from radocc.engine.diagnose import depth_quality
+
+    depths = torch.arange(1.0, 5.0, 0.5)  # 8 bins, centres 1.25 ... 4.75
+    bins = torch.tensor([0, 3, 7, -1])
+    sharp = torch.nn.functional.one_hot(bins.clamp(min=0), 8).double()
+    q = depth_quality(sharp, bins, depths, 0.5)
+    assert q["pixels"] == 3 and q["p_true"] == pytest.approx(1.0) and q["within_1m"] == 1.0
+    assert q["abs_rel"] == pytest.approx(0.0) and q["bce"] == pytest.approx(0.0, abs=1e-9)
+    flat = torch.full((4, 8), 1 / 8, dtype=torch.float64)
+    q = depth_quality(flat, bins, depths, 0.5)
+    assert q["bce"] == pytest.approx(math.log(8) + 7 * math.log(8 / 7))  # the uniform guess's depth loss
+    assert q["p_true"] == pytest.approx(1 / 8)
+    # argmax = bin 0 (first of ties): off by 0, 1.5 and 3.5 m; E[d] = 3 m against 1.25, 2.75, 4.75
+    assert q["within_1m"] == pytest.approx(1 / 3) and q["within_2m"] == pytest.approx(2 / 3)
+    assert q["abs_rel"] == pytest.approx((1.75 / 1.25 + 0.25 / 2.75 + 1.75 / 4.75) / 3)
+    assert depth_quality(flat, torch.full((4,), -1), depths, 0.5)["pixels"] == 0
 
 
 def test_reach_counts_by_hand():

@@ -73,5 +73,3 @@ def test_sparse_track_refuses_samples_without_lidarseg_and_depth_supervision(tin
     assert not (tmp_path / "x" / "last.ckpt").exists()
     with pytest.raises(ValueError, match="TPV student has none"):
         OccupancyModule(_cfg(lambda_depth=0.05), "baseline")
-    with pytest.raises(ValueError, match="lambda_lovasz"):
-        OccupancyModule(dataclasses.replace(_cfg(), student=dataclasses.replace(_cfg().student, kind="lss")), "baseline")

@@ -225,3 +225,25 @@ def test_stride_8_neck_adds_c3_and_casts_four_times_the_rays():
         assert torch.allclose(n(c3, c4, c5), ref, atol=1e-6)
     with pytest.raises(ValueError, match="neck_stride must be 8 or 16"):
         CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, neck_stride=12)))
+
+
+def test_depth_branch_starts_as_the_plain_lift_and_learns():
+    """``depth_blocks`` adds a 3x3 conv branch to the lift's depth logits: no keys without it, the same
+    outputs as the plain lift at initialisation (its last layer is zero), gradients into every layer."""
+    cfg = _small("tiny")
+    plain = CameraStudent(cfg).eval()
+    deep = CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, depth_blocks=2))).eval()
+    assert not any("depth_branch" in k for k in plain.state_dict())  # earlier checkpoints keep their keys
+    extra = set(deep.state_dict()) - set(plain.state_dict())
+    assert extra and all(k.startswith("view.depth_branch.") for k in extra)
+    deep.load_state_dict(plain.state_dict(), strict=False)
+    args = _inputs()
+    with torch.no_grad():
+        a, b = plain(**args), deep(**args)
+    assert torch.equal(a["depth"], b["depth"]) and torch.equal(a["logits"], b["logits"])
+    deep.train()
+    deep(**_inputs(b=2))["depth"][:, :, 3].square().mean().backward()
+    branch = deep.view.depth_branch
+    assert branch[-1].weight.grad.abs().sum() > 0  # the zero layer moves first; the rest follow once it has
+    with pytest.raises(ValueError, match="depth_blocks must be >= 0"):
+        CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, depth_blocks=-1)))

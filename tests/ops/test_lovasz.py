@@ -31,3 +31,30 @@ def test_it_is_the_jaccard_loss_on_one_hot_predictions():
         union = ((pred == c) | (labels == c)).sum()
         want.append(1 - inter / union)
     assert float(lovasz_softmax(probs, labels)) == pytest.approx(float(torch.stack(want).double().mean()))
+
+
+def test_one_sort_for_all_classes_equals_a_loop_over_classes():
+    """The vectorised form (every present class sorted in one call) against the paper's Alg. 1 run
+    class by class, float64, with absent classes and ignored points."""
+    g = torch.Generator().manual_seed(0)
+    probs = torch.rand(500, 6, generator=g, dtype=torch.float64).softmax(1).requires_grad_()
+    labels = torch.randint(0, 4, (500,), generator=g)  # classes 4 and 5 absent
+    labels[::7] = 9  # ignored
+    keep = labels != 9
+    p, y = probs[keep], labels[keep]
+    ref = []
+    for c in range(6):
+        fg = (y == c).double()
+        if fg.sum() == 0:
+            continue
+        err, perm = torch.sort((fg - p[:, c]).abs(), descending=True)
+        gt = fg[perm]
+        inter, union = gt.sum() - gt.cumsum(0), gt.sum() + (1 - gt).cumsum(0)
+        jac = 1 - inter / union
+        ref.append(torch.dot(err, torch.cat([jac[:1], jac[1:] - jac[:-1]])))
+    ref = torch.stack(ref).mean()
+    got = lovasz_softmax(probs, labels, ignore=9)
+    torch.testing.assert_close(got, ref)
+    g1, = torch.autograd.grad(got, probs)
+    g2, = torch.autograd.grad(ref, probs)
+    torch.testing.assert_close(g1, g2)

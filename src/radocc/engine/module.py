@@ -43,6 +43,19 @@ def occupancy_loss(logits: Tensor, labels: Tensor, mask: Tensor | None, weight: 
     return (ce * m).sum() / m.sum().clamp(min=1.0)
 
 
+def voxel_lovasz(logits: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Lovasz-softmax over the voxels of a dense prediction (OccFormer / SurroundOcc add it to the
+    voxel CE): every class including free, averaged over the classes present, on the voxels in ``mask``.
+
+    logits (B, C, X, Y, Z); target (B, X, Y, Z) int64 class; mask (B, X, Y, Z) bool or None (all).
+    """
+    probs = logits.float().softmax(1).movedim(1, -1)  # (B, X, Y, Z, C), float32 for the sort
+    if mask is None:
+        mask = torch.ones_like(target, dtype=torch.bool)
+    m = mask.bool()
+    return lovasz_softmax(probs[m], target[m])
+
+
 def depth_loss(depth_probs: Tensor, bins: Tensor) -> Tensor:
     """BEVDet's depth loss: binary cross-entropy between depth distributions and one-hot LiDAR bins,
     summed over bins and over the pixels that have a point, divided by their number.
@@ -173,9 +186,6 @@ class OccupancyModule(L.LightningModule):
         if stage != "teacher" and cfg.student.kind == "tpv" and t.lambda_depth > 0:
             raise ValueError("[train] lambda_depth supervises the LSS lift's depth distribution; the TPV student has "
                              "none (set lambda_depth = 0)")
-        if t.lambda_lovasz > 0 and stage != "teacher" and cfg.student.kind != "tpv":
-            raise ValueError("[train] lambda_lovasz is the TPV student's point loss (TPVFormer's Lovasz-softmax on the "
-                             "lidarseg points); this student (kind = lss) decodes no points")
         if t.ray_pixels not in RAY_PIXELS:
             raise ValueError(f"[train] ray_pixels must be one of {RAY_PIXELS}, got {t.ray_pixels!r}")
         if stage == "distill":
@@ -198,7 +208,7 @@ class OccupancyModule(L.LightningModule):
     def forward(self, batch: dict) -> dict:
         if self.stage == "teacher":
             return self.model(batch["points"], **camera_inputs(batch))
-        if self.cfg.train.lambda_lovasz > 0:  # the TPV student decodes the lidarseg points too (a student-only term)
+        if self.cfg.train.lambda_lovasz > 0 and self.cfg.student.kind == "tpv":  # it decodes the lidarseg points too
             return self.model(**camera_inputs(batch), points=batch["lidarseg_points"])
         return self.model(**camera_inputs(batch))
 
@@ -215,10 +225,13 @@ class OccupancyModule(L.LightningModule):
             target, mask = batch["semantics"], select_mask(batch, t.loss_mask)
         losses = {"loss_occ": occupancy_loss(out["logits"], target, mask, weight)}
         if t.lambda_lovasz > 0 and self.stage != "teacher":
-            pl = [lg[inside] for lg, inside in zip(out["point_logits"], out["point_inside"])]
-            pt = [lb.to(self.device)[inside] for lb, inside in zip(batch["lidarseg_labels"], out["point_inside"])]
-            losses["loss_lovasz"] = t.lambda_lovasz * lovasz_softmax(torch.cat(pl)[:, 1:17].softmax(1), torch.cat(pt) - 1,
-                                                                     ignore=-1)
+            if self.cfg.student.kind == "tpv":  # TPVFormer: at the lidarseg points, the 16 classes
+                pl = [lg[inside] for lg, inside in zip(out["point_logits"], out["point_inside"])]
+                pt = [lb.to(self.device)[inside] for lb, inside in zip(batch["lidarseg_labels"], out["point_inside"])]
+                lov = lovasz_softmax(torch.cat(pl)[:, 1:17].softmax(1), torch.cat(pt) - 1, ignore=-1)
+            else:
+                lov = voxel_lovasz(out["logits"], target, mask)
+            losses["loss_lovasz"] = t.lambda_lovasz * lov
         if t.lambda_depth > 0 and self.stage != "teacher":
             bins = depth_targets(batch, self.cfg.student, tuple(out["depth"].shape[-2:]))
             losses["loss_depth"] = t.lambda_depth * depth_loss(out["depth"], bins)
@@ -294,9 +307,26 @@ class OccupancyModule(L.LightningModule):
 
     def configure_optimizers(self):
         t = self.cfg.train
-        opt = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=t.lr, weight_decay=t.weight_decay)
+        opt = torch.optim.AdamW(param_groups(self.model, t.lr, t.backbone_lr_mult), lr=t.lr, weight_decay=t.weight_decay)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, t))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def param_groups(model: torch.nn.Module, lr: float, backbone_lr_mult: float = 1.0) -> list[dict]:
+    """AdamW parameter groups: the image backbone + neck (``backbone.`` / ``neck.``, a teacher's under
+    ``camera.``) at ``lr * backbone_lr_mult``, the rest at ``lr``; frozen parameters left out. One
+    group when the factor is 1."""
+    if backbone_lr_mult <= 0:
+        raise ValueError(f"[train] backbone_lr_mult must be > 0, got {backbone_lr_mult}")
+    if backbone_lr_mult == 1.0:  # the parameters' own order: optimizer states of earlier checkpoints still fit
+        return [{"params": [p for p in model.parameters() if p.requires_grad]}]
+    image, rest = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            parts = name.split(".")
+            parts = parts[1:] if parts[0] == "camera" else parts
+            (image if parts[0] in ("backbone", "neck") else rest).append(p)
+    return [{"params": rest}, {"params": image, "lr": lr * backbone_lr_mult}]
 
 
 def rendered_distillation(cfg: ModelConfig, t=None) -> RenderedDistillation:

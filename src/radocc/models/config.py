@@ -56,6 +56,11 @@ class StudentConfig:
     """Depth range end (m), BEVDet: 45."""
     depth_step: float = 0.5
     """Depth bin size (m), BEVDet: 0.5."""
+    depth_blocks: int = 0
+    """3x3 conv + BN + ReLU blocks of a depth branch on the neck's features whose output is added to
+    the lift's depth logits (0 = the lift's 1x1 convolution alone). BEVDet's DepthNet gives depth its
+    own deeper branch, since a 1x1 convolution sees one feature pixel; the branch's last layer starts
+    at zero, so a student starts as without it."""
     context_channels: int = 64
     """Channels of the lifted volume."""
     history: int = 0
@@ -153,6 +158,10 @@ class TrainConfig:
 
     lr: float = 1e-4
     """AdamW learning rate."""
+    backbone_lr_mult: float = 1.0
+    """Factor on ``lr`` for the image backbone + FPN neck (a student's, or a teacher's camera branch):
+    below 1 a pretrained backbone keeps more of what it learnt while the freshly initialised lift and
+    decoder train at full ``lr`` (BEVFormer / TPVFormer train their backbone at 0.1x)."""
     weight_decay: float = 1e-2
     """AdamW weight decay."""
     grad_clip: float = 5.0
@@ -266,9 +275,12 @@ class TrainConfig:
     saved in place of the raw weights; 0 = off. The authors use MEGVII's EMA (0.999 over ~21k
     iterations); a 400-step run needs a shorter memory (e.g. 0.95) to average the same share of the run."""
     lambda_lovasz: float = 0.0
-    """Lovasz-softmax on the TPV student's logits at the keyframe's lidarseg points (TPVFormer's
-    lidarseg recipe: voxel CE + point Lovasz, weight 1; the 16 classes, 'others' ignored); 0 = off. A
-    student term: a teacher trained from the same preset ignores it."""
+    """Lovasz-softmax, a surrogate of 1 - IoU that weighs every present class alike, added to the
+    occupancy CE; 0 = off. The TPV student: on its logits at the keyframe's lidarseg points
+    (TPVFormer's lidarseg recipe: voxel CE + point Lovasz, weight 1; the 16 classes, 'others'
+    ignored). The LSS student: over the voxels of the loss mask, every class including free
+    (OccFormer / SurroundOcc add it to the voxel CE). A student term: a teacher trained from the
+    same preset ignores it."""
     lambda_depth: float = 0.0
     """The student's depth supervision from LiDAR (BEVDet/BEVDepth): binary cross-entropy between each
     feature pixel's depth distribution and the one-hot bin of the nearest keyframe point projected

@@ -15,18 +15,33 @@ from radocc.ops.voxel_pool import frustum_points, voxel_pool, voxel_pool_index, 
 class LSSViewTransform(nn.Module):
     """Per-pixel depth distribution (softmax over bins) x context features, pooled into voxels."""
 
-    def __init__(self, in_channels: int, context_channels: int, depths: Tensor, grid: VoxelGrid) -> None:
+    def __init__(self, in_channels: int, context_channels: int, depths: Tensor, grid: VoxelGrid,
+                 depth_blocks: int = 0) -> None:
         super().__init__()
         self.register_buffer("depths", depths, persistent=False)
         self.net = nn.Conv2d(in_channels, len(depths) + context_channels, 1)
+        self.depth_branch = None
+        if depth_blocks > 0:
+            layers = []
+            for _ in range(depth_blocks):
+                layers += [nn.Conv2d(in_channels, in_channels, 3, padding=1, bias=False), nn.BatchNorm2d(in_channels),
+                           nn.ReLU(inplace=True)]
+            last = nn.Conv2d(in_channels, len(depths), 1)
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
+            self.depth_branch = nn.Sequential(*layers, last)
         self.c, self.grid = context_channels, grid
 
     def forward(self, feats: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor,
                 image_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
         """feats (B, N, C, h, w) -> volume (B, C_ctx, X, Y, Z) and depth probabilities (B, N, D, h, w)."""
         b, n, c, h, w = feats.shape
-        x = self.net(feats.flatten(0, 1))
-        depth = x[:, : len(self.depths)].softmax(1)
+        f = feats.flatten(0, 1)
+        x = self.net(f)
+        logits = x[:, : len(self.depths)]
+        if self.depth_branch is not None:
+            logits = logits + self.depth_branch(f)
+        depth = logits.softmax(1)
         ctx = x[:, len(self.depths):]
         lifted = depth[:, None] * ctx[:, :, None]  # (BN, C, D, h, w)
         lifted = lifted.view(b, n, self.c, len(self.depths), h, w).permute(0, 1, 3, 4, 5, 2)  # (B, N, D, h, w, C)
@@ -61,7 +76,9 @@ class CameraStudent(nn.Module):
         self.backbone = ImageBackbone(s.backbone, s.backbone_weights, self.image_size, c3=s.neck_stride == 8)
         self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
         depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
-        self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid)
+        if s.depth_blocks < 0:
+            raise ValueError(f"[student] depth_blocks must be >= 0, got {s.depth_blocks}")
+        self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid, s.depth_blocks)
         self.history = s.history
         if s.lift_upsample < 1:
             raise ValueError(f"[student] lift_upsample must be >= 1, got {s.lift_upsample}")

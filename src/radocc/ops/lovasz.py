@@ -12,9 +12,10 @@ __all__ = ["lovasz_softmax", "lovasz_grad"]
 def lovasz_grad(gt_sorted: Tensor) -> Tensor:
     """Gradient of the Lovasz extension of the Jaccard loss w.r.t. errors sorted in decreasing order.
 
-    gt_sorted: (P,) float, 1 where the point is of the class, in the order of the sorted errors.
+    gt_sorted: (P,) or (P, K) float, 1 where the point is of the class, in the order of the sorted
+    errors (one column per class).
     """
-    gts = gt_sorted.sum()
+    gts = gt_sorted.sum(0)
     intersection = gts - gt_sorted.cumsum(0)
     union = gts + (1 - gt_sorted).cumsum(0)
     jaccard = 1.0 - intersection / union
@@ -39,10 +40,8 @@ def lovasz_softmax(probs: Tensor, labels: Tensor, ignore: int | None = None) -> 
         probs, labels = probs[keep], labels[keep]
     if len(labels) == 0:
         return probs.sum() * 0.0
-    losses = []
-    for c in torch.unique(labels).tolist():
-        fg = (labels == c).to(probs.dtype)
-        errors = (fg - probs[:, c]).abs()
-        errors_sorted, perm = torch.sort(errors, descending=True)
-        losses.append(torch.dot(errors_sorted, lovasz_grad(fg[perm])))
-    return torch.stack(losses).mean()
+    present = torch.bincount(labels, minlength=probs.shape[1]).nonzero().squeeze(1)  # no sort, unlike unique
+    fg = (labels[:, None] == present[None]).to(probs.dtype)  # (P, K): one column per present class
+    errors = (fg - probs[:, present]).abs()
+    errors_sorted, perm = torch.sort(errors, dim=0, descending=True)  # every class in one sort
+    return (errors_sorted * lovasz_grad(fg.gather(0, perm))).sum(0).mean()
