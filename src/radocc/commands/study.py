@@ -12,7 +12,7 @@ from pathlib import Path
 # Minutes each stage takes on the 2-core development machine (Xeon 2.0 GHz; docs/results.md, "The study
 # regime"): the world 13.2, pretraining 3.9, the teacher 800 steps at 1.33 s, a baseline 800 at 0.95 s
 # (+ evaluation), a distilled student (the paper's recipe) about 1.6 s a step.
-STAGE_MINUTES = {"world": 13.0, "pretrain": 4.0, "teacher": 18.0, "baseline": 13.0, "distill": 22.0}
+STAGE_MINUTES = {"world": 13.0, "pretrain": 4.0, "teacher": 27.0, "baseline": 15.0, "distill": 22.0}  # measured here (docs/results.md)
 
 
 def run(args: argparse.Namespace) -> int:
