@@ -321,8 +321,9 @@ def depth_quality(probs: Tensor, bins: Tensor, depths: Tensor, step: float) -> d
     if n == 0:
         return {"pixels": 0, "bce": float("nan"), "p_true": float("nan"), "within_1m": float("nan"),
                 "within_2m": float("nan"), "abs_rel": float("nan")}
-    onehot = torch.nn.functional.one_hot(k, p.shape[1]).double()
-    bce = torch.nn.functional.binary_cross_entropy(p.clamp(1e-12, 1 - 1e-12), onehot, reduction="sum") / n
+    from radocc.engine.module import depth_loss
+
+    bce = depth_loss(p.T[None, None, :, :, None], k.view(1, 1, -1, 1))  # as (B, N, D, h, w) with h = P, w = 1
     centres = depths.double() + step / 2
     off = (p.argmax(1) - k).abs().double() * step
     true_d = centres[k]
@@ -342,8 +343,8 @@ def lift_depth(ckpts: dict[str, str], index: str, split: str = "train", max_samp
     for name, path in ckpts.items():
         cfg, stage, state = load_checkpoint(path)
         if stage == "teacher" or cfg.student.kind != "lss":
-            raise ValueError(f"{name}={path}: --depth needs an LSS student checkpoint (this one is a {stage} "
-                             f"{'' if stage == 'teacher' else cfg.student.kind + ' student'})")
+            what = "teacher" if stage == "teacher" else f"{cfg.student.kind} student"
+            raise ValueError(f"{name}={path}: --depth needs an LSS student checkpoint (this one is a {what})")
         model = build_model(cfg, stage, state, where=str(path)).eval()
         ds = OccDataset(index, split, data_config(cfg, stage, False), train=False)
         probs, bins = [], []
