@@ -153,6 +153,7 @@ def recipe_rows(args, student, opt) -> dict:
     from radocc.engine.run import data_config
     from radocc.models import FusionTeacher, load_config
     from radocc.models.config import apply_recipe
+    from radocc.ops import authors_num_samples
 
     cfg = apply_recipe(load_config(str(Path(__file__).resolve().parents[1] / "configs" / "tiny.toml")), args.recipe)
     batch = collate([OccDataset(args.index, "train", data_config(cfg, "distill", segments=cfg.train.lambda_sad > 0),
@@ -192,13 +193,25 @@ def recipe_rows(args, student, opt) -> dict:
     t_full = timed(full_step, args.repeats)
     with torch.no_grad():
         t_teacher = timed(lambda: teacher(batch["points"], **camera_inputs(batch)), args.repeats)
-    row = {"recipe": args.recipe, "lidar_rays": rays, "samples_per_ray": int(rd.last.student.samples.ray_counts[0]),
+    # the reference path beside it: every one of the N samples of every ray rendered
+    rd.fixed_drop_outside = False
+    t_call_all = timed(distill_only, args.repeats) - t_fwd if rd.sampler == "fixed" else t_call
+    rd.fixed_drop_outside = True
+    distill_only()
+    n_bins = authors_num_samples(rd.grid, rd.fixed_stepsize) if rd.sampler == "fixed" else None
+    kept = rd.last.student.samples.num_samples
+    row = {"recipe": args.recipe, "lidar_rays": rays, "samples_per_ray": n_bins, "samples_rendered": kept,
+           "distill_call_all_samples_seconds": t_call_all, "drop_outside_speedup": t_call_all / t_call,
            "student_step_seconds": t_student, "distill_call_seconds": t_call,
            "teacher_forward_seconds": t_teacher, "full_step_seconds": t_full,
            "call_ratio_to_student_step": t_call / t_student, "full_step_ratio": t_full / t_student}
     print(f"\n{args.recipe} on a real sample: {rays} LiDAR-pixel rays; student step {t_student:.3f} s, "
           f"distillation call {t_call:.3f} s ({t_call / t_student:.1%}), teacher forward {t_teacher:.3f} s, "
           f"full distillation step {t_full:.3f} s = {t_full / t_student:.2f}x the student step")
+    if n_bins:
+        print(f"fixed sampler: {n_bins} samples a ray, {kept / (rays * n_bins):.1%} of them inside the box and rendered; "
+              f"rendering all of them (the reference path) the call takes {t_call_all:.3f} s, "
+              f"{t_call_all / t_call:.2f}x the call without the outside ones")
     return row
 
 

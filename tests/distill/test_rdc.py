@@ -164,6 +164,33 @@ def test_authors_variant_equals_mmdet_kd_kl_on_fixed_samples(T):
     assert got.item() == pytest.approx(soft.item() * T * T, rel=1e-6)
 
 
+@pytest.mark.parametrize("variant,reduction", [("authors", "bin"), ("softmax", "ray"), ("kl", "ray"), ("kl", "bin")])
+def test_num_bins_counts_the_missing_weight_zero_bins_back_in(variant, reduction):
+    """Rays of N bins whose weight-0 tail is not given (the fixed sampler's samples outside the box):
+    with num_bins = N the loss and its gradient at the given bins equal those on all N bins, and a ray
+    with no sample given still counts in the mean. (The missing bins' own gradient is dropped: in a
+    render it reaches no logit, their density coefficient being 0; tests/distill/test_rendered.py.)"""
+    g = torch.Generator().manual_seed(3)
+    r, n = 6, 9
+    kept = torch.tensor([9, 5, 1, 7, 0, 3])
+    bins = torch.arange(n)[None, :] < kept[:, None]  # (R, N): the given samples, a prefix of each ray
+    wt = torch.rand(r, n, generator=g, dtype=torch.float64) / n * bins
+    ws = (torch.rand(r, n, generator=g, dtype=torch.float64) / n * bins).requires_grad_()
+    et, es = 1 - wt.sum(1), 1 - ws.detach().sum(1)
+    ray = torch.arange(r).repeat_interleave(n)
+    full = rdc_loss(wt.reshape(-1), et, ws.reshape(-1), es, ray, variant=variant, temperature=10.0, reduction=reduction)
+    (g_full,) = torch.autograd.grad(full, ws)
+    m = bins.reshape(-1)
+    part = rdc_loss(wt.reshape(-1)[m], et, ws.reshape(-1)[m], es, ray[m], variant=variant, temperature=10.0,
+                    reduction=reduction, num_bins=n)
+    (g_part,) = torch.autograd.grad(part, ws)
+    assert part.item() == pytest.approx(full.item(), rel=1e-9)
+    assert torch.allclose(g_part[bins], g_full[bins], rtol=1e-9, atol=1e-15)
+    assert bool((g_part[~bins] == 0).all())
+    with pytest.raises(ValueError, match="num_bins = 4 is below"):
+        rdc_loss(wt.reshape(-1)[m], et, ws.reshape(-1)[m], es, ray[m], variant=variant, num_bins=4)
+
+
 def test_rdc_temperature_must_be_positive():
     wt, et, ws, es = _pair()
     for bad in (0.0, -1.0, float("nan")):

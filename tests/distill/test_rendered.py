@@ -163,7 +163,7 @@ def test_the_authors_configuration_renders_n_samples_on_every_masked_pixel():
     mask[0, :, 8:12, 10:30:3] = True
     rd = RenderedDistillation(GRID, num_rays=0, sampler="fixed", rdc_variant="authors", rdc_temperature=10.0,
                               kl_reduction="bin", density_mode="softplus", lambda_sad=0.0, lambda_rdc=1.0,
-                              lambda_kl=1.0, keep_renders=True)
+                              lambda_kl=1.0, keep_renders=True, fixed_drop_outside=False)
     t, s = _logits(0, 1), _logits(1, 1)
     out = rd(t, s, K, T, (H, W), pixel_mask=mask)
     r = rd.last
@@ -186,3 +186,31 @@ def test_the_authors_configuration_renders_n_samples_on_every_masked_pixel():
         RenderedDistillation(GRID, num_rays=-1)
     with pytest.raises(ValueError, match="sampler must be one of"):
         RenderedDistillation(GRID, sampler="cone")
+
+
+@pytest.mark.parametrize("variant", ["authors", "kl"])
+def test_fixed_sampler_without_its_outside_samples_gives_the_same_losses_and_gradients(variant):
+    """The fast path (samples outside the box left out, counted back into the RDC) against the reference
+    (all N samples of every ray rendered), float64: losses and the student's logit gradients."""
+    K, T, seg = _batch(1)
+    mask = torch.zeros(1, 6, H, W, dtype=torch.bool)
+    mask[0, :, 4:16:2, 2:40:3] = True
+    t, s = _logits(0, 1).double(), _logits(1, 1).double()
+    out, grads = {}, {}
+    for drop in (False, True):
+        rd = RenderedDistillation(GRID, num_rays=0, sampler="fixed", rdc_variant=variant, rdc_temperature=10.0,
+                                  kl_reduction="bin", density_mode="softplus", lambda_rdc=1.0, lambda_sad=1.0,
+                                  lambda_kl=1.0, lambda_silog=1.0, keep_renders=True, fixed_drop_outside=drop)
+        x = s.clone().requires_grad_()
+        losses = rd(t, x, K.double(), T.double(), (H, W), segments=seg, pixel_mask=mask)
+        sum(losses.values()).backward()
+        out[drop], grads[drop] = {k: v.item() for k, v in losses.items()}, x.grad
+        kept = rd.last.student.samples.num_samples
+        if drop:
+            assert kept < 0.9 * full  # some samples were outside and are gone
+        else:
+            full = kept
+    assert set(out[True]) == {"loss_rdc", "loss_sad", "loss_kl", "loss_silog"}
+    for k in out[False]:
+        assert out[True][k] == pytest.approx(out[False][k], rel=1e-9, abs=1e-15), k
+    assert torch.allclose(grads[True], grads[False], rtol=1e-9, atol=1e-15)

@@ -398,3 +398,9 @@ def test_fixed_sampler_is_the_authors_n_samples_at_z_depth_steps():
     expect = [(1 - a) ** i * a for i in range(7)] + [0.0] * 5
     assert torch.allclose(out.weights[:12], torch.tensor(expect), atol=1e-6)
     assert out.escaped[0].item() == pytest.approx((1 - a) ** 7, rel=1e-5)
+    # keep_outside=False: only the samples inside, each ray's in order; the same weights and escaped mass
+    kept = sample_fixed(rays, grid, 0.3, 12, scale, keep_outside=False)
+    assert kept.ray_counts.tolist() == [7, 4] and kept.ray_offsets.tolist() == [0, 7]
+    assert torch.equal(kept.t_points, s.t_points[inside]) and torch.equal(kept.index, s.index[inside])
+    again = render_samples(density, None, kept)
+    assert torch.equal(again.weights, out.weights[inside]) and torch.equal(again.escaped, out.escaped)

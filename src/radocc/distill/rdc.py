@@ -68,6 +68,7 @@ def rdc_loss(
     smoothing: float = 1e-6,
     reduction: str = "ray",
     ray_weights: Tensor | None = None,
+    num_bins: int | None = None,
 ) -> Tensor:
     """KL(teacher || student) between ray termination distributions, averaged over rays.
 
@@ -90,8 +91,17 @@ def rdc_loss(
         ray_weights: (R,) non-negative weight of each ray, or None (all 1): the mean over rays becomes
             sum_r w_r KL_r / sum_r w_r over the rays that have a sample (see
             :func:`radocc.distill.ray_class_weights`).
+        num_bins: None (each ray's bins are its samples) or N: every ray has N sample bins, of which
+            the samples given are some and the rest have weight exactly 0 in both the teacher and the
+            student (the ``"fixed"`` sampler's samples outside the box, left out with
+            ``keep_outside=False``). They are counted back in closed form, so the value equals the
+            one on all N samples: for the softmax variants each missing bin adds exp(0) = 1 to both
+            normalisers and p (log p - log q) = (log n_S - log n_T) / n_T to the KL; for ``"kl"`` it
+            adds nothing (p = q) but counts in the smoothing and the bin mean. Every ray is then
+            in the mean, also one with no sample given.
     Returns:
-        () scalar, the (weighted) mean over rays that have at least one sample (0 if none has).
+        () scalar, the (weighted) mean over rays that have at least one sample (0 if none has), or
+        over all rays with ``num_bins``.
     """
     variant = check_rdc_variant(variant, temperature)
     if reduction not in KL_REDUCTIONS:
@@ -104,6 +114,11 @@ def rdc_loss(
         )
     wt, ws = weights_teacher.float().detach(), weights_student.float()
     counts = torch.bincount(ray_indices, minlength=r)
+    missing = None
+    if num_bins is not None:
+        if counts.numel() and int(counts.max()) > num_bins:
+            raise ValueError(f"num_bins = {num_bins} is below the samples of a ray ({int(counts.max())})")
+        missing, counts = num_bins - counts, torch.full_like(counts, num_bins)
     has = counts > 0
     n_valid = has.sum()
     if n_valid == 0:
@@ -123,11 +138,16 @@ def rdc_loss(
         zt, zs = wt.double() / temperature, ws.double() / temperature
         # softmax within each ray: the weights are in [0, 1], so exp cannot overflow
         et_, es_ = torch.exp(zt), torch.exp(zs)
-        log_nt = torch.log(_segment_sum(et_, ray_indices, r).clamp(min=1e-30))
-        log_ns = torch.log(_segment_sum(es_, ray_indices, r).clamp(min=1e-30))
+        sum_t, sum_s = _segment_sum(et_, ray_indices, r), _segment_sum(es_, ray_indices, r)
+        if missing is not None:  # the weight-0 bins not given: exp(0) = 1 each
+            sum_t, sum_s = sum_t + missing, sum_s + missing
+        log_nt = torch.log(sum_t.clamp(min=1e-30))
+        log_ns = torch.log(sum_s.clamp(min=1e-30))
         log_p = zt - log_nt[ray_indices]
         log_q = zs - log_ns[ray_indices]
         kl = _segment_sum(torch.exp(log_p) * (log_p - log_q), ray_indices, r)
+        if missing is not None:  # each: p = 1 / n_T, log p - log q = log n_S - log n_T
+            kl = kl + missing * torch.exp(-log_nt) * (log_ns - log_nt)
         if variant == "authors":
             kl = kl * temperature**2
         kl = kl.to(ws.dtype)

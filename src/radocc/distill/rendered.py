@@ -23,7 +23,7 @@ from radocc.ops import (
 )
 from radocc.ops.density import DENSITY_MODES
 from radocc.ops.rays import Rays
-from radocc.ops.samplers import SAMPLERS
+from radocc.ops.samplers import SAMPLERS, authors_num_samples
 
 __all__ = ["RenderedDistillation", "DistillRenders", "ray_class_weights"]
 
@@ -89,6 +89,10 @@ class RenderedDistillation(nn.Module):
             ``"fixed"`` is the authors' sampler (N samples per ray at z-depth steps of
             ``fixed_stepsize`` voxels, see :func:`radocc.ops.sample_fixed`).
         fixed_stepsize: the ``"fixed"`` sampler's step in voxel units (the authors' depth-bin step, 0.5).
+        fixed_drop_outside: the ``"fixed"`` sampler's samples outside the box (weight 0 in both
+            renders) are left out of the rendering and counted back into the RDC in closed form
+            (``rdc_loss(num_bins=N)``): the same losses and gradients at 43% of the samples on the
+            demo's LiDAR-pixel rays. False renders all N samples of every ray (the reference path).
         density_mode: how logits become density (``"prob"`` or ``"softplus"``).
         lambda_rdc, lambda_sad, lambda_kl: loss weights (paper supp. Table 2 best: 100, 10, 10);
             a weight of 0 switches that loss off.
@@ -128,6 +132,7 @@ class RenderedDistillation(nn.Module):
         fixed_stepsize: float = 0.5,
         lambda_render_depth: float = 0.0,
         lambda_render_sem: float = 0.0,
+        fixed_drop_outside: bool = True,
     ) -> None:
         super().__init__()
         if density_mode not in DENSITY_MODES:
@@ -150,6 +155,7 @@ class RenderedDistillation(nn.Module):
         self.rdc_variant, self.rdc_temperature, self.kl_reduction = rdc_variant, rdc_temperature, kl_reduction
         self.keep_renders, self.ray_balance, self.fixed_stepsize = keep_renders, ray_balance, fixed_stepsize
         self.lambda_render_depth, self.lambda_render_sem = lambda_render_depth, lambda_render_sem
+        self.fixed_drop_outside = fixed_drop_outside
         self.last: DistillRenders | None = None
 
     @property
@@ -218,8 +224,10 @@ class RenderedDistillation(nn.Module):
         bi, vi, pix = sample_pixels(num, b, n, h, w, mask=pixel_mask, generator=generator, device=K.device)
         rays = rays_from_pixels(bi, vi, pix, K, cam2ego, img_aug, bda)
         zscale = ray_depth_scale(rays, cam2ego, bda)
+        drop = self.sampler == "fixed" and self.fixed_drop_outside
         samples = make_samples(rays, self.grid, self.sampler, self.step_size, depth_scale=zscale,
-                               fixed_stepsize=self.fixed_stepsize)
+                               fixed_stepsize=self.fixed_stepsize, keep_outside=not drop)
+        num_bins = authors_num_samples(self.grid, self.fixed_stepsize) if drop else None
         need_sem = self.lambda_sad > 0 or self.lambda_kl > 0
         balance = self.ray_balance > 0 and (self.lambda_rdc > 0 or self.lambda_kl > 0)
         teacher, ray_w = None, None
@@ -233,6 +241,7 @@ class RenderedDistillation(nn.Module):
             losses["loss_rdc"] = self.lambda_rdc * rdc_loss(
                 teacher.weights, teacher.escaped, student.weights, student.escaped, samples.ray_indices,
                 len(rays), self.rdc_variant, self.rdc_temperature, reduction=self.kl_reduction, ray_weights=ray_w,
+                num_bins=num_bins,
             )
         px = pix.long()
         seg_ids = None

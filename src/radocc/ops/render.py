@@ -446,20 +446,22 @@ def make_samples(
     interpolation: str = "trilinear",
     depth_scale: Tensor | None = None,
     fixed_stepsize: float = 0.5,
+    keep_outside: bool = True,
 ) -> RaySamples:
     """The samples of any sampler behind one call (see :mod:`radocc.ops.samplers`).
 
     ``"fixed"`` (the authors' code) ignores ``step_size``, ``near`` and ``far``: its spacing and count
     come from the grid and ``fixed_stepsize`` (voxel units; the authors pass their depth-bin step, 0.5;
     :func:`~radocc.ops.samplers.authors_step`, :func:`~radocc.ops.samplers.authors_num_samples`), and
-    ``depth_scale`` (R,) turns them into z-depth steps (see :func:`~radocc.ops.samplers.sample_fixed`)."""
+    ``depth_scale`` (R,) turns them into z-depth steps, and ``keep_outside=False`` leaves out its samples
+    outside the box (see :func:`~radocc.ops.samplers.sample_fixed`)."""
     if sampler == "voxel":
         return traverse_voxels(rays, grid, near=near, far=far)
     if sampler == "uniform":
         return sample_uniform(rays, grid, step_size, near=near, far=far, interpolation=interpolation)
     if sampler == "fixed":
         return sample_fixed(rays, grid, authors_step(grid, fixed_stepsize), authors_num_samples(grid, fixed_stepsize),
-                            depth_scale)
+                            depth_scale, keep_outside)
     raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
 
 

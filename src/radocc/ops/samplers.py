@@ -190,6 +190,7 @@ def sample_fixed(
     step_size: float,
     num_samples: int,
     depth_scale: Tensor | None = None,
+    keep_outside: bool = True,
 ) -> RaySamples:
     """The authors' samples: every ray gets the same ``num_samples`` point samples.
 
@@ -206,8 +207,14 @@ def sample_fixed(
         rays: R rays; grid: the voxel grid; step_size: metres of z-depth between samples (see
             :func:`authors_step`); num_samples: N (see :func:`authors_num_samples`).
         depth_scale: (R,) metres along the ray per metre of z-depth, or None (1: steps along the ray).
+        keep_outside: True (the authors' layout): the samples outside the box are kept, with
+            coefficient 0. False: they are left out. Their density is 0, so they change no weight,
+            transmittance, escaped mass, depth or rendered semantics of the samples kept, and the
+            authors' RDC counts them back in as weight-0 bins (``rdc_loss(..., num_bins=N)``). On
+            the demo's LiDAR-pixel rays 57% of the samples lie outside the box.
     Returns:
-        RaySamples with exactly N samples per ray (``ray_counts`` all N), ``exact=False``, dual lookup.
+        RaySamples, ``exact=False``, dual lookup: exactly N samples per ray (``ray_counts`` all N)
+        with ``keep_outside``, else the ones inside the box, each ray's still in order of ``t``.
     """
     if step_size <= 0 or num_samples <= 0:
         raise ValueError(f"step_size and num_samples must be positive, got {step_size} and {num_samples}")
@@ -221,12 +228,19 @@ def sample_fixed(
     points = torch.index_select(rays.origins, 0, ray_indices) + t[:, None] * torch.index_select(rays.directions, 0, ray_indices)
     lo, hi = grid.lower_tensor(dev, dt), grid.upper_tensor(dev, dt)
     inside = ((points >= lo) & (points <= hi)).all(dim=1)
+    if keep_outside:
+        counts = torch.full((r,), num_samples, device=dev, dtype=torch.long)
+        offsets = torch.arange(r, device=dev) * num_samples
+    else:  # the lookups only for the samples kept
+        keep = torch.nonzero(inside).squeeze(1)
+        ray_indices, t, points = ray_indices[keep], t[keep], points[keep]
+        counts = torch.bincount(ray_indices, minlength=r)
+        offsets = torch.cumsum(counts, 0) - counts
     flat, coef = _dual_lookup(points, grid)
     qx, qy, qz = dual_shape(grid)
     index = flat + torch.index_select(rays.batch, 0, ray_indices) * (qx * qy * qz)
-    coef = coef * inside[:, None].to(coef.dtype)
-    counts = torch.full((r,), num_samples, device=dev, dtype=torch.long)
-    offsets = torch.arange(r, device=dev) * num_samples
+    if keep_outside:
+        coef = coef * inside[:, None].to(coef.dtype)
     return RaySamples(ray_indices, t, t + step_size, t, index, coef, "dual", offsets, counts, False)
 
 
