@@ -215,3 +215,15 @@ def test_study_pretrains_once_for_the_teacher_and_every_student(world, tmp_path,
     assert main(argv) == 0
     second = capsys.readouterr().out
     assert "baseline seed 0: cached" in second and "training" not in second and "pretraining" not in second
+
+
+def test_a_cached_pretraining_of_another_world_is_refused(tmp_path):
+    from radocc.commands.ablate import check_pretrain_world
+
+    folder = tmp_path / "pretrain" / "abc"
+    check_pretrain_world(folder, tmp_path / "world_a")  # first use: records the world
+    assert (folder / "world.txt").read_text().strip() == str((tmp_path / "world_a").resolve())
+    check_pretrain_world(folder, tmp_path / "world_a")  # the same world: fine
+    with pytest.raises(ValueError, match="holds a pretraining on the world .*world_a, not on .*world_b"):
+        check_pretrain_world(folder, tmp_path / "world_b")
+    assert (folder / "world.txt").read_text().strip().endswith("world_a")  # nothing changed

@@ -150,6 +150,7 @@ def ensure_pretrain(base, variant: dict, world: Path, out: Path, prefix: str = "
     from radocc.engine.pretrain import pretrain
 
     cfg, ckpt = pretrain_ckpt(base, variant, out)
+    check_pretrain_world(ckpt.parent, world)
     if _done(ckpt, cfg.pretrain.steps):
         return ckpt
     print(f"{prefix}pretraining the {cfg.student.backbone} backbone ({cfg.pretrain.steps} steps) in {ckpt.parent}", flush=True)
@@ -157,6 +158,22 @@ def ensure_pretrain(base, variant: dict, world: Path, out: Path, prefix: str = "
     pretrain(cfg, str(world / "index.json"), ckpt.parent, resume=ckpt.exists(), progress=progress)
     print(f"  pretrained in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
     return ckpt
+
+
+def check_pretrain_world(folder: Path, world: Path) -> None:
+    """A pretraining folder records the world it trains on (``world.txt``, written on first use; a
+    folder cached before has none and is taken as this world's). The folder's name hashes the config,
+    not the world, so a cached pretraining of another world under the same OUT is refused, not reused."""
+    record = Path(folder) / "world.txt"
+    here = str(Path(world).resolve())
+    if record.exists():
+        there = record.read_text().strip()
+        if there != here:
+            raise ValueError(f"{folder} holds a pretraining on the world {there}, not on {here}: "
+                             f"use another --out for this world (nothing was changed)")
+        return
+    record.parent.mkdir(parents=True, exist_ok=True)
+    record.write_text(here + "\n")
 
 
 def resolve(variant: dict, seed: int, out: Path, base) -> dict:
