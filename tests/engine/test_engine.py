@@ -457,6 +457,14 @@ def test_depth_quality_by_hand():
     assert q["within_1m"] == pytest.approx(1 / 3) and q["within_2m"] == pytest.approx(2 / 3)
     assert q["abs_rel"] == pytest.approx((1.75 / 1.25 + 0.25 / 2.75 + 1.75 / 4.75) / 3)
     assert depth_quality(flat, torch.full((4,), -1), depths, 0.5)["pixels"] == 0
+    # by class: lidarseg 4 = car (sharp right), 15 = manmade (uniform), 0 = no class, 16 has only a no-target pixel
+    from radocc.engine.diagnose import depth_quality_by_class
+
+    probs = torch.cat([sharp[:2], flat[:2]])
+    per = depth_quality_by_class(probs, torch.tensor([0, 3, 7, -1]), torch.tensor([4, 4, 15, 16]), depths, 0.5)
+    assert set(per) == {"car", "manmade"}
+    assert per["car"]["pixels"] == 2 and per["car"]["within_1m"] == 1.0
+    assert per["manmade"]["pixels"] == 1 and per["manmade"]["p_true"] == pytest.approx(1 / 8)
 
 
 def test_reach_counts_by_hand():

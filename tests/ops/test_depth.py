@@ -80,3 +80,7 @@ def test_pixel_maps_keep_the_nearest_point_and_its_label():
     assert int((d > 0).sum()) == 2 and int((c > 0).sum()) == 2
     # the depth map at full resolution is the same function
     torch.testing.assert_close(d, depth_map_from_points(cloud, K, cam2ego, img_aug, bda, (H, W), (H, W)))
+    # on 2 x 2 patches: the nearest of the points in a patch, and its label
+    d2, c2 = pixel_maps_from_points(cloud, labels, K, cam2ego, img_aug, bda, (H, W), feat_hw=(4, 11))
+    assert d2.shape == (1, 4, 11) and d2[0, 1, 3].item() == pytest.approx(5.0) and c2[0, 1, 3].item() == 11
+    torch.testing.assert_close(d2, depth_map_from_points(cloud, K, cam2ego, img_aug, bda, (H, W), (4, 11)))

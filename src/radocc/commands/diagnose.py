@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         name, path = item.split("=", 1)
         ckpts[name] = path
     if args.depth:
-        res = lift_depth(ckpts, args.data, args.split, max_samples=args.samples)
+        res = lift_depth(ckpts, args.data, args.split, max_samples=args.samples, by_class=args.by_class)
         print(f"the LSS lift's depth distributions against the keyframe LiDAR returns ({args.split}, {args.samples} samples)\n")
         print(depth_table(res))
         return _write_json(args, res)
@@ -115,6 +115,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="instead: per class, the share of its voxels each model predicts right / free, and its mean probability")
     p.add_argument("--depth", action="store_true",
                    help="instead: how well each LSS student's lift places the LiDAR returns (depth BCE, argmax within 1 / 2 m)")
+    p.add_argument("--by-class", action="store_true",
+                   help="with --depth: also a row per lidarseg class (the class of the patch's nearest lidarseg point)")
     p.add_argument("--classes", default="car,manmade,vegetation", help="with --reach: comma-separated Occ3D class names")
     p.add_argument("--lift-reach", default=None, metavar="K,K,...",
                    help="instead (no --ckpt): share of each class's voxels the student's lift reaches, per lift_upsample")

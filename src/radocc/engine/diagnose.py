@@ -332,9 +332,26 @@ def depth_quality(probs: Tensor, bins: Tensor, depths: Tensor, step: float) -> d
             "abs_rel": float(((p @ centres - true_d).abs() / true_d).mean())}
 
 
-def lift_depth(ckpts: dict[str, str], index: str, split: str = "train", max_samples: int = 8) -> dict[str, dict[str, float]]:
+def depth_quality_by_class(probs: Tensor, bins: Tensor, classes: Tensor, depths: Tensor, step: float,
+                           min_pixels: int = 1) -> dict[str, dict[str, float]]:
+    """:func:`depth_quality` of the pixels of each lidarseg class (``classes`` (P,) int 1..16, 0 = none),
+    keyed by the class's name, for the classes with at least ``min_pixels`` pixels that have a target."""
+    from radocc.metrics.occupancy import LIDARSEG_CLASSES
+
+    out = {}
+    for c, name in enumerate(LIDARSEG_CLASSES, start=1):
+        sel = (classes == c) & (bins >= 0)
+        if int(sel.sum()) >= min_pixels:
+            out[name] = depth_quality(probs[sel], bins[sel], depths, step)
+    return out
+
+
+def lift_depth(ckpts: dict[str, str], index: str, split: str = "train", max_samples: int = 8,
+               by_class: bool = False) -> dict[str, dict[str, float]]:
     """:func:`depth_quality` of each LSS student checkpoint's lift against the keyframe LiDAR returns
-    (the targets of ``lambda_depth``), on ``max_samples`` samples spread over ``split``."""
+    (the targets of ``lambda_depth``), on ``max_samples`` samples spread over ``split``. ``by_class``
+    adds a row ``"NAME / CLASS"`` per lidarseg class: the pixels whose nearest lidarseg point in the
+    feature pixel's patch has that class (samples without lidarseg labels add none)."""
     from radocc.data.dataset import OccDataset, collate
     from radocc.engine.module import camera_inputs, depth_targets
     from radocc.engine.run import build_model, data_config, load_checkpoint
@@ -347,16 +364,35 @@ def lift_depth(ckpts: dict[str, str], index: str, split: str = "train", max_samp
             raise ValueError(f"{name}={path}: --depth needs an LSS student checkpoint (this one is a {what})")
         model = build_model(cfg, stage, state, where=str(path)).eval()
         ds = OccDataset(index, split, data_config(cfg, stage, False), train=False)
-        probs, bins = [], []
+        probs, bins, classes = [], [], []
         for i in spread(len(ds), max_samples):
             b = collate([ds[i]])
             with torch.no_grad():
                 d = model(**camera_inputs(b))["depth"]  # (1, N, D, h, w)
             probs.append(d.movedim(2, -1).reshape(-1, d.shape[2]))
             bins.append(depth_targets(b, cfg.student, tuple(d.shape[-2:])).reshape(-1))
+            if by_class:
+                classes.append(_patch_classes(b, tuple(d.shape[-2:])).reshape(-1))
         s = cfg.student
-        out[name] = depth_quality(torch.cat(probs), torch.cat(bins), model.view.depths, s.depth_step)
+        p, k = torch.cat(probs), torch.cat(bins)
+        out[name] = depth_quality(p, k, model.view.depths, s.depth_step)
+        if by_class:
+            for cls, q in depth_quality_by_class(p, k, torch.cat(classes), model.view.depths, s.depth_step).items():
+                out[f"{name} / {cls}"] = q
     return out
+
+
+def _patch_classes(batch: dict, feat_hw: tuple[int, int]) -> Tensor:
+    """(N, h, w) lidarseg class of the nearest keyframe lidarseg point in each feature pixel's patch (0 = none)."""
+    from radocc.ops.depth import pixel_maps_from_points
+
+    n = batch["K"].shape[1]
+    if "lidarseg_points" not in batch:
+        return torch.zeros(n, *feat_hw, dtype=torch.long)
+    _, c = pixel_maps_from_points(batch["lidarseg_points"][0].to(batch["K"].dtype), batch["lidarseg_labels"][0],
+                                  batch["K"][0], batch["cam2ego"][0], batch["img_aug"][0], batch["bda"][0],
+                                  tuple(batch["images"].shape[-2:]), feat_hw=feat_hw)
+    return c
 
 
 def depth_table(res: dict) -> str:

@@ -75,21 +75,24 @@ def depth_map_from_points(points: Tensor, K: Tensor, cam2ego: Tensor, img_aug: T
 
 
 def pixel_maps_from_points(points: Tensor, labels: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor,
-                           bda: Tensor | None, image_hw: tuple[int, int], min_depth: float = 1e-3
-                           ) -> tuple[Tensor, Tensor]:
-    """Per image pixel, the z-depth and the label of the nearest point that projects into it.
+                           bda: Tensor | None, image_hw: tuple[int, int], min_depth: float = 1e-3,
+                           feat_hw: tuple[int, int] | None = None) -> tuple[Tensor, Tensor]:
+    """Per image pixel (or feature pixel), the z-depth and the label of the nearest point that projects into it.
 
     Args:
         points: (P, 3) and labels: (P,) int; the rest as in :func:`depth_map_from_points`.
+        feat_hw: (h, w) to map patches of a feature map as :func:`depth_map_from_points` does
+            (None = the image's pixels).
     Returns:
-        depth: (N, H, W) metres, 0 where no point falls; label: (N, H, W) int64, the nearest point's
-        label (the largest among points at exactly that depth), 0 where no point falls.
+        depth: (N, h, w) metres, 0 where no point falls; label: (N, h, w) int64, the nearest point's
+        label (the largest among points at exactly that depth), 0 where no point falls; (h, w) =
+        ``feat_hw`` or ``image_hw``.
     """
     if labels.shape != points.shape[:1]:
         raise ValueError(f"labels must be (P,) = ({points.shape[0]},), got {tuple(labels.shape)}")
-    H, W = image_hw
+    H, W = feat_hw or image_hw
     uv, z = project_points(points, K, cam2ego, img_aug, bda)
-    flat, ok = _patch_index(uv, z, image_hw, image_hw, min_depth)
+    flat, ok = _patch_index(uv, z, image_hw, (H, W), min_depth)
     size = K.shape[0] * H * W
     nearest = _nearest_depth(flat, ok, z, size)
     win = ok & (z == nearest[flat])
