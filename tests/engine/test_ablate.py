@@ -104,6 +104,9 @@ def test_ablate_runs_caches_and_tabulates(world, tmp_path, capsys):
     meta = json.loads((tmp_path / "abl" / "runs" / "baseline_ft-s0" / "run.json").read_text())
     assert json.loads(meta["config"])["train"]["init_from"] == str(tmp_path / "abl" / "runs" / "baseline-s0" / "last.ckpt")
     assert run(ft) == 0 and "baseline_ft seed 0: cached" in capsys.readouterr().out
+    # the table of a sitting without the baseline still has its cached runs as the reference row
+    summary = json.loads((tmp_path / "abl" / "ablation.json").read_text())
+    assert list(summary["variants"]) == ["baseline", "baseline_ft"] and summary["variants"]["baseline"]["seeds"] == [0, 1]
 
 
 def test_init_must_name_a_variant_without_its_own_init(tmp_path):
@@ -227,3 +230,12 @@ def test_a_cached_pretraining_of_another_world_is_refused(tmp_path):
     with pytest.raises(ValueError, match="holds a pretraining on the world .*world_a, not on .*world_b"):
         check_pretrain_world(folder, tmp_path / "world_b")
     assert (folder / "world.txt").read_text().strip().endswith("world_a")  # nothing changed
+
+
+def test_study_estimates_every_variant_from_a_measured_stage_time():
+    from radocc.commands.study import STAGE_MINUTES, _stage_kind
+
+    variants, _ = load_variants(VARIANTS)
+    kinds = {n: _stage_kind(v) for n, v in variants.items()}
+    assert set(kinds.values()) <= set(STAGE_MINUTES)
+    assert kinds["authors_r50"] == "distill_authors" and kinds["prob_kd"] == "distill" and kinds["baseline_ema"] == "baseline"

@@ -375,11 +375,12 @@ def run(args: argparse.Namespace) -> int:
                           progress=not args.quiet, variants=variants)
         r = ensure_eval(meta, out / "runs" / f"{name}-s{seed}", eval_index, args.split)
         print(f"    mIoU {r['miou']:.2f}  lidarseg {r['lidarseg_miou']:.2f}", flush=True)
-    # the table over every cached run of the chosen variants (seeds not asked for this time included)
+    # the table over every cached run of the chosen variants (seeds not asked for this time included),
+    # and the baseline's cached runs as the reference row of the deltas even when it was not asked for
     rows: dict[str, list[dict]] = {}
     cost = 0.0
     key = f"{eval_index.resolve()}:{args.split}"
-    for name in names:
+    for name in (["baseline"] if "baseline" in variants and "baseline" not in names else []) + names:
         for meta_path in sorted((out / "runs").glob(f"{name}-s*/run.json")):
             meta = json.loads(meta_path.read_text())
             if meta.get("variant") != name or key not in meta.get("evals", {}):

@@ -10,9 +10,11 @@ import time
 from pathlib import Path
 
 # Minutes each stage takes on the 2-core development machine (Xeon 2.0 GHz; docs/results.md, "The study
-# regime"): the world 13.2, pretraining 3.9, the teacher 800 steps at 1.33 s, a baseline 800 at 0.95 s
-# (+ evaluation), a distilled student (the paper's recipe) about 1.6 s a step.
-STAGE_MINUTES = {"world": 13.0, "pretrain": 4.0, "teacher": 27.0, "baseline": 15.0, "distill": 22.0}  # measured here (docs/results.md)
+# regime" and "The dense-track rows in the study regime"): the world 13.2, pretraining 3.9, the teacher
+# 800 steps at 1.33 s, a baseline 12-14.5, a distilled student 25.6 (the paper's recipe) to 32 (Hinton KD),
+# one of the authors' recipes 42.4 (every LiDAR-return pixel rendered, 3.2 s a step).
+STAGE_MINUTES = {"world": 13.0, "pretrain": 4.0, "teacher": 27.0, "baseline": 15.0, "distill": 29.0,
+                 "distill_authors": 43.0}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     if not (out / "teacher" / "last.ckpt").exists():
         todo += [("pretrain", 1), ("teacher", 1)]
     runs = [(n, s) for n in names for s in seeds if not (out / "runs" / f"{n}-s{s}" / "last.ckpt").exists()]
-    todo += [("distill" if variants[n]["stage"] == "distill" else "baseline", 1) for n, _ in runs]
+    todo += [(_stage_kind(variants[n]), 1) for n, _ in runs]
     est = sum(STAGE_MINUTES[k] * n for k, n in todo)
     print(f"radocc study: {len(names)} variant(s) x {len(seeds)} seed(s) in {out}; about {est:.0f} min on a 2-core CPU "
           f"for what is not cached ({', '.join(k for k, _ in todo) or 'nothing'})", flush=True)
@@ -51,6 +53,13 @@ def run(args: argparse.Namespace) -> int:
     rc = ablate.run(ns)
     print(f"radocc study: {(time.perf_counter() - t0) / 60:.1f} min in all this sitting")
     return rc
+
+
+def _stage_kind(variant: dict) -> str:
+    """The STAGE_MINUTES entry of a variant's run."""
+    if variant["stage"] != "distill":
+        return "baseline"
+    return "distill_authors" if str(variant.get("recipe", "")).startswith("authors") else "distill"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
