@@ -239,3 +239,43 @@ def test_study_estimates_every_variant_from_a_measured_stage_time():
     kinds = {n: _stage_kind(v) for n, v in variants.items()}
     assert set(kinds.values()) <= set(STAGE_MINUTES)
     assert kinds["authors_r50"] == "distill_authors" and kinds["prob_kd"] == "distill" and kinds["baseline_ema"] == "baseline"
+
+
+def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, capsys):
+    """`radocc ablate` / `study` continue a run killed mid-way (train(resume=True), which the engine
+    tests check gives the uninterrupted run's weights) instead of training it anew."""
+    import torch
+
+    import radocc.engine.run as engine_run
+    from radocc.commands.ablate import ensure_run
+    from radocc.models import load_config
+
+    base = load_config("tiny")
+    calls = []
+
+    def killed(cfg, index, stage, out, teacher_ckpt=None, progress=True, resume=False):
+        calls.append(resume)
+        torch.save({"global_step": 3}, out / "last.ckpt")
+        raise KeyboardInterrupt
+
+    def finishing(cfg, index, stage, out, teacher_ckpt=None, progress=True, resume=False):
+        calls.append(resume)
+        torch.save({"global_step": cfg.train.max_steps}, out / "last.ckpt")
+        return out / "last.ckpt"
+
+    variant = {"stage": "baseline"}
+    monkeypatch.setattr(engine_run, "train", killed)
+    with pytest.raises(KeyboardInterrupt):
+        ensure_run(base, "baseline", variant, 0, 8, tmp_path / "world", tmp_path, tmp_path / "t.ckpt", progress=False)
+    assert (tmp_path / "runs" / "baseline-s0" / "partial.json").exists()
+    monkeypatch.setattr(engine_run, "train", finishing)
+    meta = ensure_run(base, "baseline", variant, 0, 8, tmp_path / "world", tmp_path, tmp_path / "t.ckpt", progress=False)
+    assert calls == [False, True] and meta["resumed_at_step"] == 3
+    assert "training (baseline, 8 steps, resuming at step 3)" in capsys.readouterr().out
+    assert not (tmp_path / "runs" / "baseline-s0" / "partial.json").exists()
+    # another config (another seed's run dir aside, here: another length) does not resume a foreign checkpoint
+    torch.save({"global_step": 3}, tmp_path / "runs" / "baseline-s0" / "last.ckpt")
+    (tmp_path / "runs" / "baseline-s0" / "run.json").unlink()
+    (tmp_path / "runs" / "baseline-s0" / "partial.json").write_text('{"config": "other", "teacher_stamp": null}')
+    ensure_run(base, "baseline", variant, 0, 8, tmp_path / "world", tmp_path, tmp_path / "t.ckpt", progress=False)
+    assert calls[-1] is False

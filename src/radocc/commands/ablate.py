@@ -266,13 +266,32 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
         print(f"  {name} seed {seed}: config changed since the cached run; retraining")
     skips = cfg.train.epochs > 0 and cfg.train.skip_bad_samples
     length = f"up to {steps} steps, less the bad samples skipped" if skips else f"{steps} steps"
-    print(f"{prefix}{name} seed {seed}: training ({variant['stage']}, {length})", flush=True)
+    # a run of this config that was interrupted (partial.json beside its last checkpoint) continues
+    # where its checkpoint stopped: train(resume=True) gives the uninterrupted run's weights
+    partial_path = run_dir / "partial.json"
+    partial = json.loads(partial_path.read_text()) if partial_path.exists() else {}
+    start = 0
+    if partial.get("config") == cfg_json and partial.get("teacher_stamp") == stamp and ckpt.exists():
+        import torch
+
+        try:
+            start = int(torch.load(ckpt, map_location="cpu", weights_only=True).get("global_step", 0))
+        except Exception:  # an unreadable checkpoint: train anew
+            start = 0
+    again = f", resuming at step {start}" if start else ""
+    print(f"{prefix}{name} seed {seed}: training ({variant['stage']}, {length}{again})", flush=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    partial_path.write_text(json.dumps({"config": cfg_json, "teacher_stamp": stamp}))
     t0 = time.perf_counter()
     train(cfg, str(world / "index.json"), variant["stage"], run_dir,
-          teacher_ckpt=str(teacher) if variant["stage"] == "distill" else None, progress=progress)
+          teacher_ckpt=str(teacher) if variant["stage"] == "distill" else None, progress=progress,
+          resume=start > 0)
     meta = {"config": cfg_json, "variant": name, "seed": seed, "train_seconds": time.perf_counter() - t0,
             "teacher": str(teacher), "teacher_stamp": stamp, "evals": {}}
+    if start:
+        meta["resumed_at_step"] = start  # train_seconds: the sitting that finished it (the interrupted part unknown)
     meta_path.write_text(json.dumps(meta, indent=1))
+    partial_path.unlink()
     return meta
 
 
