@@ -56,15 +56,25 @@ def load_variants(path: str | Path) -> tuple[dict, dict]:
     return variants, groups
 
 
-def _done(ckpt: Path, steps: int | None) -> bool:
-    """Whether ``ckpt`` finished a run of ``steps`` steps; ``None``: of the length the run itself resolved
-    and recorded in the checkpoint's config (an epoch-based run)."""
+def _ckpt_state(ckpt: Path) -> dict | None:
+    """The checkpoint's contents, or None when it is missing or unreadable."""
     import torch
 
     if not ckpt.exists():
+        return None
+    try:
+        return torch.load(ckpt, map_location="cpu", weights_only=True)
+    except Exception:
+        return None
+
+
+def _done(ckpt: Path, steps: int | None) -> bool:
+    """Whether ``ckpt`` finished a run of ``steps`` steps; ``None``: of the length the run itself resolved
+    and recorded in the checkpoint's config (an epoch-based run)."""
+    state = _ckpt_state(ckpt)
+    if state is None:
         return False
     try:
-        state = torch.load(ckpt, map_location="cpu", weights_only=True)
         if steps is None:
             steps = int(state["hyper_parameters"]["config"]["train"]["max_steps"])
         return int(state.get("global_step", -1)) >= steps
@@ -271,13 +281,9 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
     partial_path = run_dir / "partial.json"
     partial = json.loads(partial_path.read_text()) if partial_path.exists() else {}
     start = 0
-    if partial.get("config") == cfg_json and partial.get("teacher_stamp") == stamp and ckpt.exists():
-        import torch
-
-        try:
-            start = int(torch.load(ckpt, map_location="cpu", weights_only=True).get("global_step", 0))
-        except Exception:  # an unreadable checkpoint: train anew
-            start = 0
+    if partial.get("config") == cfg_json and partial.get("teacher_stamp") == stamp:
+        state = _ckpt_state(ckpt)  # None (missing or unreadable): train anew
+        start = int(state.get("global_step", 0)) if state is not None else 0
     again = f", resuming at step {start}" if start else ""
     print(f"{prefix}{name} seed {seed}: training ({variant['stage']}, {length}{again})", flush=True)
     run_dir.mkdir(parents=True, exist_ok=True)
