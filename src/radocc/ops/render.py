@@ -31,6 +31,7 @@ from radocc.ops.samplers import (
     RaySamples,
     authors_num_samples,
     authors_step,
+    ray_starts,
     sample_fixed,
     sample_uniform,
     traverse_voxels,
@@ -89,7 +90,7 @@ def packed_to_padded(
             num_rays, w, dtype=torch.bool, device=values.device
         )
     counts = torch.bincount(ray_indices, minlength=num_rays)
-    offsets = torch.cumsum(counts, 0) - counts
+    offsets = ray_starts(counts)
     pos = torch.arange(s, device=values.device) - offsets[ray_indices]
     n = width if width is not None else max(int(counts.max().item()), 1)
     out = values.new_full((num_rays, n) + values.shape[1:], fill)
@@ -128,7 +129,7 @@ def render_weight_from_density(
     tau = sigmas * (t_ends - t_starts)
     counts = torch.bincount(ray_indices, minlength=num_rays) if ray_counts is None else ray_counts
     if ray_offsets is None:
-        ray_offsets = torch.cumsum(counts, 0) - counts
+        ray_offsets = ray_starts(counts)
     if tau.numel() == 0:
         return tau, torch.ones_like(tau), tau.new_ones(num_rays)
     tau64 = tau.double()

@@ -85,7 +85,7 @@ class RaySamples:
         counts = torch.bincount(self.ray_indices[keep], minlength=self.num_rays)
         return RaySamples(
             self.ray_indices[keep], self.t_starts[keep], self.t_ends[keep], self.t_points[keep],
-            self.index[keep], self.coef[keep], self.lookup, torch.cumsum(counts, 0) - counts,
+            self.index[keep], self.coef[keep], self.lookup, ray_starts(counts),
             counts, self.exact,
         )
 
@@ -96,9 +96,15 @@ class RaySamples:
         ]
 
 
+def ray_starts(counts: Tensor) -> Tensor:
+    """Per-ray sample counts (R,) -> where each ray's samples begin in the packed order (R,): the
+    exclusive prefix sum."""
+    return torch.cumsum(counts, 0) - counts
+
+
 def _pack(counts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Per-ray counts (R,) -> ray_indices (S,), offsets (R,), position within ray (S,)."""
-    offsets = torch.cumsum(counts, 0) - counts
+    offsets = ray_starts(counts)
     ray_indices = torch.repeat_interleave(torch.arange(counts.numel(), device=counts.device), counts)
     pos = torch.arange(ray_indices.numel(), device=counts.device) - offsets[ray_indices]
     return ray_indices, offsets, pos
@@ -235,7 +241,7 @@ def sample_fixed(
         keep = torch.nonzero(inside).squeeze(1)
         ray_indices, t, points = ray_indices[keep], t[keep], points[keep]
         counts = torch.bincount(ray_indices, minlength=r)
-        offsets = torch.cumsum(counts, 0) - counts
+        offsets = ray_starts(counts)
     flat, coef = _dual_lookup(points, grid)
     qx, qy, qz = dual_shape(grid)
     index = flat + torch.index_select(rays.batch, 0, ray_indices) * (qx * qy * qz)
@@ -329,7 +335,7 @@ def traverse_voxels(
     flat = torch.cat(flats) if flats else torch.zeros(0, device=dev, dtype=torch.long)
     del starts, ends, rids, flats
     counts = torch.bincount(ray_indices, minlength=len(rays))
-    offsets = torch.cumsum(counts, 0) - counts
+    offsets = ray_starts(counts)
     t_points = 0.5 * (t_starts + t_ends)
     index = flat.add_(torch.index_select(rays.batch, 0, ray_indices) * grid.num_voxels)
     coef = torch.ones_like(t_starts)[:, None]
