@@ -46,6 +46,39 @@ def test_summary_is_mean_and_sample_std():
     table, out = summarize(rows, {"baseline": {}, "rdc": {}}, "val")
     assert out["baseline"]["miou_mean"] == 11.0 and out["baseline"]["miou_std"] == pytest.approx(math.sqrt(2))
     assert "| baseline |  | 0,1 | 11.00 ± 1.41 | - |" in table and "| rdc |  | 0 | 13.00 | +2.00 |" in table
+    assert "teacher" not in table
+    # with the teacher's evaluation: its row, and the share of the baseline-to-teacher gap closed on the means
+    table, _ = summarize(rows, {"baseline": {}, "rdc": {}}, "val", {"miou": 15.0, "lidarseg_miou": 8.0})
+    assert "| teacher | the frozen LiDAR + camera teacher every distiller learns from | 0 | 15.00 | +4.00 | 8.00 | +2.00 | - |" in table
+    assert "| rdc |  | 0 | 13.00 | +2.00 | 6.00 | +0.00 | 50% / 0% |" in table
+    assert "| baseline |  | 0,1 | 11.00 ± 1.41 | - | 6.00 ± 1.41 | - | - |" in table
+
+
+def test_teacher_evaluation_is_cached_beside_it_until_it_or_the_index_changes(tmp_path, monkeypatch):
+    import os
+
+    import radocc.engine.run as engine_run
+    from radocc.commands.ablate import teacher_eval
+
+    calls = []
+
+    def fake(ckpt, index, split, rayiou=False, progress=True):
+        calls.append((index, rayiou))
+        return {"miou": 30.0 + len(calls), "lidarseg_miou": 20.0, **({"rayiou": {"rayiou": 1.0}} if rayiou else {})}
+
+    monkeypatch.setattr(engine_run, "evaluate", fake)
+    t = tmp_path / "teacher" / "last.ckpt"
+    t.parent.mkdir()
+    t.write_bytes(b"x")
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    assert teacher_eval(t, a, "val")["miou"] == 31.0
+    assert teacher_eval(t, a, "val")["miou"] == 31.0 and len(calls) == 1  # cached in teacher/eval-val.json
+    assert teacher_eval(t, b, "val", compute=False) is None  # another index: not the cached one
+    assert teacher_eval(t, a, "val", rayiou=True)["miou"] == 32.0  # RayIoU asked, none cached
+    assert teacher_eval(t, a, "val")["rayiou"] == {"rayiou": 1.0} and len(calls) == 2  # a superset serves
+    os.utime(t, ns=(t.stat().st_atime_ns, t.stat().st_mtime_ns + 10**9))
+    assert teacher_eval(t, a, "val")["miou"] == 33.0  # a new checkpoint
+    assert calls[-1] == (str(a.resolve()), False)
 
 
 def test_ablation_figure_draws_the_means_of_the_summary(tmp_path):
@@ -82,10 +115,13 @@ def test_ablate_runs_caches_and_tabulates(world, tmp_path, capsys):
     # a second sitting reuses every run and evaluation, and the table is the same
     table = (tmp_path / "abl" / "ablation.md").read_text()
     assert (tmp_path / "abl" / "ablation.png").read_bytes()[:4] == b"\x89PNG"  # the figure beside the table
+    assert "| teacher |" in table  # a distiller is in the table: the teacher's row, evaluated once
+    t_eval = tmp_path / "abl" / "teacher" / "eval-val.json"
+    seen = t_eval.stat().st_mtime_ns
     assert run(args) == 0
     second = capsys.readouterr().out
     assert ": training (" not in second and second.count(": cached") == 4
-    assert (tmp_path / "abl" / "ablation.md").read_text() == table
+    assert (tmp_path / "abl" / "ablation.md").read_text() == table and t_eval.stat().st_mtime_ns == seen
     # a new teacher invalidates the distilled runs, not the baselines
     import os
 

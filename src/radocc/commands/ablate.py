@@ -315,7 +315,32 @@ def ensure_eval(meta: dict, run_dir: Path, eval_index: Path, split: str, **kw) -
     return meta["evals"][key]
 
 
-def summarize(rows: dict[str, list[dict]], variants: dict, split: str) -> tuple[str, dict]:
+def teacher_eval(teacher: Path, eval_index: Path, split: str, rayiou: bool = False, compute: bool = True) -> dict | None:
+    """The frozen teacher's evaluation on ``(eval_index, split)``, cached beside its checkpoint in
+    ``eval-<split>.json`` and computed again when the checkpoint (its mtime) or the index changes, or
+    when RayIoU is asked for and the cached one has none. ``compute=False``: the cached one or None."""
+    from radocc.engine.run import evaluate
+
+    teacher, index = Path(teacher), str(Path(eval_index).resolve())
+    path = teacher.parent / f"eval-{split}.json"
+    if path.exists():
+        res = json.loads(path.read_text())
+        # files written by the demo before the index was recorded were always of its own world's index
+        if (res.get("ckpt_mtime") == teacher.stat().st_mtime and res.get("eval_index", index) == index
+                and (not rayiou or "rayiou" in res)):
+            return res
+    if not compute:
+        return None
+    res = dict(evaluate(teacher, index, split, rayiou=rayiou, progress=False), ckpt_mtime=teacher.stat().st_mtime,
+               eval_index=index)
+    path.write_text(json.dumps(res))
+    return res
+
+
+def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: dict | None = None) -> tuple[str, dict]:
+    """The mean ± std table of the runs per variant, with deltas against the baseline's mean and, given
+    the ``teacher``'s evaluation, its row and the share of the baseline-to-teacher gap each variant
+    closes, ``(variant - baseline) / (teacher - baseline)`` on the mean (Occ3D / lidarseg mIoU)."""
     def ms(vals):
         vals = [v for v in vals if v == v]
         if not vals:
@@ -330,18 +355,36 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str) -> tuple[
         return f"{m:.2f} ± {sd:.2f}" if sd == sd else f"{m:.2f}"
 
     base = ms([r["miou"] for r in rows.get("baseline", [])])[0]
+    base_l = ms([r["lidarseg_miou"] for r in rows.get("baseline", [])])[0]
     out = {}
+    head = "| Variant | What | Seeds | mIoU | Δ vs baseline | lidarseg mIoU |"
+    if teacher is not None:
+        head += " Δ lidarseg | teacher gap closed (mIoU / lidarseg) |"
     lines = [f"Occ3D mIoU (%) on {split}, mean ± sample std over seeds (mask_camera); lidarseg mIoU likewise\n",
-             "| Variant | What | Seeds | mIoU | Δ vs baseline | lidarseg mIoU |", "| --- | --- | --- | --- | --- | --- |"]
+             head, "|" + " --- |" * head.count(" |")]
+    if teacher is not None:
+        lines.append(f"| teacher | the frozen LiDAR + camera teacher every distiller learns from | 0 | {teacher['miou']:.2f} | "
+                     f"{teacher['miou'] - base:+.2f} | {teacher['lidarseg_miou']:.2f} | "
+                     f"{teacher['lidarseg_miou'] - base_l:+.2f} | - |")
+
+    def closed(v, b, t):
+        return f"{100 * (v - b) / (t - b):.0f}%" if v == v and b == b and abs(t - b) > 1e-9 else "-"
+
     for name, rs in rows.items():
         m, sd = ms([r["miou"] for r in rs])
         lm, lsd = ms([r["lidarseg_miou"] for r in rs])
         seeds = sorted(r["seed"] for r in rs)
         out[name] = {"seeds": seeds, "miou_mean": m, "miou_std": sd, "lidarseg_mean": lm, "lidarseg_std": lsd,
                      "miou": [r["miou"] for r in rs], "lidarseg": [r["lidarseg_miou"] for r in rs]}
-        delta = f"{m - base:+.2f}" if base == base and m == m and name != "baseline" else "-"
-        lines.append(f"| {name} | {variants[name].get('about', '')} | {','.join(map(str, seeds))} | {fmt(m, sd)} | {delta} | "
-                     f"{fmt(lm, lsd)} |")
+        other = name != "baseline"
+        delta = f"{m - base:+.2f}" if base == base and m == m and other else "-"
+        line = f"| {name} | {variants[name].get('about', '')} | {','.join(map(str, seeds))} | {fmt(m, sd)} | {delta} | {fmt(lm, lsd)} |"
+        if teacher is not None:
+            dl = f"{lm - base_l:+.2f}" if base_l == base_l and lm == lm and other else "-"
+            gap = (f"{closed(m, base, teacher['miou'])} / {closed(lm, base_l, teacher['lidarseg_miou'])}"
+                   if other else "-")
+            line += f" {dl} | {gap} |"
+        lines.append(line)
     return "\n".join(lines) + "\n", out
 
 
@@ -415,11 +458,17 @@ def run(args: argparse.Namespace) -> int:
                 continue  # a run of another preset or length: not comparable
             cost += meta.get("train_seconds", 0.0) + meta["evals"][key].get("eval_seconds", 0.0)
             rows.setdefault(name, []).append(dict(meta["evals"][key], seed=meta["seed"]))
-    table, summary = summarize(rows, variants, f"{args.split} of {eval_index}")
+    # the teacher's row when a distiller is in the table (evaluated once, cached beside the teacher)
+    t_res = None
+    if any(variants[n]["stage"] == "distill" for n in rows) and Path(teacher).exists():
+        t_res = teacher_eval(Path(teacher), eval_index, args.split)
+    table, summary = summarize(rows, variants, f"{args.split} of {eval_index}", t_res)
     stem = args.table or "ablation"
     (out / f"{stem}.md").write_text(table)
+    t_json = None if t_res is None else {"ckpt": str(teacher), "miou": t_res["miou"], "lidarseg": t_res["lidarseg_miou"]}
     (out / f"{stem}.json").write_text(json.dumps({"steps": steps, "split": args.split, "eval_index": str(eval_index),
-                                                  "variants": summary, "compute_seconds": cost}, indent=1))
+                                                  "variants": summary, "teacher": t_json, "compute_seconds": cost},
+                                                 indent=1))
     if summary:
         from radocc.vis.figures import ablation_figure
 

@@ -20,10 +20,10 @@ DEFAULT_VARIANT = "rdc_rsc_bin"
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from radocc.commands.ablate import _done, ensure_eval, ensure_run, load_variants
+    from radocc.commands.ablate import _done, ensure_eval, ensure_run, load_variants, teacher_eval
     from radocc.data.index import build_index
     from radocc.data.synth import VERSION, synthesize
-    from radocc.engine.run import evaluate, results_table, train
+    from radocc.engine.run import results_table, train
     from radocc.models import load_config
 
     t_start = time.perf_counter()
@@ -85,13 +85,7 @@ def run(args: argparse.Namespace) -> int:
         variant, meta = runs[name]
         rows[label if variant == DEFAULT_VARIANT or name == "baseline" else f"RadOcc ({variant})"] = ensure_eval(
             meta, out / "runs" / f"{variant}-s{args.seed}", index, "val", rayiou=True)
-    t_eval = out / "teacher" / "eval-val.json"
-    if t_eval.exists() and json.loads(t_eval.read_text()).get("ckpt_mtime") == teacher.stat().st_mtime:
-        rows["Teacher (LiDAR+camera)"] = json.loads(t_eval.read_text())
-    else:
-        rows["Teacher (LiDAR+camera)"] = dict(evaluate(teacher, str(index), "val", rayiou=True, progress=False),
-                                              ckpt_mtime=teacher.stat().st_mtime)
-        t_eval.write_text(json.dumps(rows["Teacher (LiDAR+camera)"]))
+    rows["Teacher (LiDAR+camera)"] = teacher_eval(teacher, index, "val", rayiou=True)
     stages.append(("evaluate", time.perf_counter() - t0))
     table = results_table(rows)
     (out / "results.md").write_text(table)
