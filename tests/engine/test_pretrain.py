@@ -114,6 +114,21 @@ def test_student_and_teacher_start_from_the_pretrained_backbone(pretrained):
     assert not any(k.startswith("model.head") and k[len("model."):] in student.state_dict() for k in ref)
 
 
+def test_the_tpv_student_starts_from_the_same_pretraining(pretrained):
+    """The sparse track's student has the dense one's backbone + neck: one pretraining serves both."""
+    from radocc.models import TPVStudent
+    from radocc.models.config import TPVConfig
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, kind="tpv", pretrained=str(pretrained)),
+                              tpv=TPVConfig(channels=8, heads=2, layers=1, downsample=4, pillar_points=2, points=2,
+                                            hybrid_points=0, ffn_channels=8, hidden_channels=8))
+    tpv = TPVStudent(cfg)
+    load_pretrained_parts(tpv, cfg, "baseline")
+    ref = {k[len("model."):]: v for k, v in _state(pretrained).items() if k.startswith(("model.backbone.", "model.neck."))}
+    assert ref and all(torch.equal(tpv.state_dict()[k], v) for k, v in ref.items())
+
+
 def test_backbone_mismatch_is_refused_with_the_differing_keys(pretrained):
     cfg = _cfg()
     wide = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, neck_channels=24))
