@@ -272,6 +272,10 @@ def test_two_process_evaluation_equals_one_process(world, tmp_path):
     assert two["voxels"] == one["voxels"] and same(two["miou"], one["miou"])
     assert two["iou"].keys() == one["iou"].keys() and all(same(two["iou"][k], one["iou"][k]) for k in one["iou"])
     assert two["lidarseg_miou"] == one["lidarseg_miou"]
+    # the per-class lidarseg IoU beside its mean (the sparse track's Table 2 columns)
+    assert one["lidarseg_iou"].keys() == two["lidarseg_iou"].keys() and len(one["lidarseg_iou"]) == 16
+    vals = [v for v in one["lidarseg_iou"].values() if not math.isnan(v)]
+    assert vals and one["lidarseg_miou"] == pytest.approx(sum(vals) / len(vals))
 
 
 def test_learning_rate_recipe():

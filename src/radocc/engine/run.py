@@ -317,10 +317,10 @@ def evaluate(ckpt: str | Path, index: str, split: str = "val", eval_mask: str | 
             ray.update(pred[0], batch["semantics"][0], scene_lidar_origins(records, i, xy_bound=bound))
     occ.all_reduce()
     seg.all_reduce()
-    res = occ.compute()
+    res, seg_res = occ.compute(), seg.compute()
     out = {"stage": stage, "split": split, "metric": "Occ3D mIoU", "eval_mask": mask_name, "loss_mask": cfg.train.loss_mask,
            "tta": tta, "miou": res["miou"], "iou": res["iou"], "voxels": res["voxels"],
-           "lidarseg_miou": seg.compute()["miou"], "samples": len(ds)}
+           "lidarseg_miou": seg_res["miou"], "lidarseg_iou": seg_res["iou"], "samples": len(ds)}
     if ray is not None:
         ray.all_reduce()
         out["rayiou"] = ray.compute()
