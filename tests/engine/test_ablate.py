@@ -52,6 +52,9 @@ def test_summary_is_mean_and_sample_std():
     assert "| teacher | the frozen LiDAR + camera teacher every distiller learns from | 0 | 15.00 | +4.00 | 8.00 | +2.00 | - |" in table
     assert "| rdc |  | 0 | 13.00 | +2.00 | 6.00 | +0.00 | 50% / 0% |" in table
     assert "| baseline |  | 0,1 | 11.00 ± 1.41 | - | 6.00 ± 1.41 | - | - |" in table
+    # a teacher below the baseline (the sparse track's dense Occ3D mIoU) leaves no gap to close
+    table, _ = summarize(rows, {"baseline": {}, "rdc": {}}, "val", {"miou": 9.0, "lidarseg_miou": 8.0})
+    assert "| rdc |  | 0 | 13.00 | +2.00 | 6.00 | +0.00 | - / 0% |" in table
 
 
 def test_teacher_evaluation_is_cached_beside_it_until_it_or_the_index_changes(tmp_path, monkeypatch):

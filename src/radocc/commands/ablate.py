@@ -340,7 +340,8 @@ def teacher_eval(teacher: Path, eval_index: Path, split: str, rayiou: bool = Fal
 def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: dict | None = None) -> tuple[str, dict]:
     """The mean ± std table of the runs per variant, with deltas against the baseline's mean and, given
     the ``teacher``'s evaluation, its row and the share of the baseline-to-teacher gap each variant
-    closes, ``(variant - baseline) / (teacher - baseline)`` on the mean (Occ3D / lidarseg mIoU)."""
+    closes, ``(variant - baseline) / (teacher - baseline)`` on the mean (Occ3D / lidarseg mIoU; "-"
+    where the teacher is not above the baseline)."""
     def ms(vals):
         vals = [v for v in vals if v == v]
         if not vals:
@@ -367,8 +368,8 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
                      f"{teacher['miou'] - base:+.2f} | {teacher['lidarseg_miou']:.2f} | "
                      f"{teacher['lidarseg_miou'] - base_l:+.2f} | - |")
 
-    def closed(v, b, t):
-        return f"{100 * (v - b) / (t - b):.0f}%" if v == v and b == b and abs(t - b) > 1e-9 else "-"
+    def closed(v, b, t):  # no gap to close where the teacher is not above the baseline
+        return f"{100 * (v - b) / (t - b):.0f}%" if v == v and b == b and t - b > 1e-9 else "-"
 
     for name, rs in rows.items():
         m, sd = ms([r["miou"] for r in rs])
