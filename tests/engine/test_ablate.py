@@ -95,6 +95,8 @@ def test_ablation_figure_draws_the_means_of_the_summary(tmp_path):
     assert drawn["miou"] == [11.0, 13.0]  # an undefined mIoU (nan) is left out of its mean, as in the table
     assert drawn["lidarseg"] == [6.0, 7.5]
     assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the teacher's line does not move the means drawn
+    assert ablation_figure(summary, tmp_path / "t.png", teacher={"miou": 20.0, "lidarseg": 9.0}) == drawn
 
 
 

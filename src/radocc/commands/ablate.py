@@ -473,7 +473,7 @@ def run(args: argparse.Namespace) -> int:
     if summary:
         from radocc.vis.figures import ablation_figure
 
-        ablation_figure(summary, out / f"{stem}.png", f"{args.split} of {eval_index}")
+        ablation_figure(summary, out / f"{stem}.png", f"{args.split} of {eval_index}", t_json)
     print()
     print(table)
     print(f"this sitting {(time.perf_counter() - started) / 60:.1f} min; all cached runs in the table cost "

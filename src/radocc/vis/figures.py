@@ -80,15 +80,16 @@ def synth_frame_figure(images: dict, lidar_ego: np.ndarray, lidar_cls: np.ndarra
     plt.close(fig)
 
 
-def ablation_figure(summary: dict, out: Path, title: str = "") -> dict[str, list[float]]:
+def ablation_figure(summary: dict, out: Path, title: str = "", teacher: dict | None = None) -> dict[str, list[float]]:
     """An ablation table as a dot plot: mean over seeds (square) with the sample std, each seed a dot.
 
     ``summary`` is :func:`radocc.commands.ablate.summarize`'s second value: variant -> {"miou_mean",
     "miou_std", "lidarseg_mean", "lidarseg_std", "miou": [per seed], "lidarseg": [per seed], ...}; the
     means and stds are drawn as the table computed them. Two panels, Occ3D mIoU and lidarseg mIoU, each zoomed to its values (a bar
     from zero would hide differences of tenths); the baseline's mean is a dashed line and its mean +- 2 std
-    (the issue's bar for a gain) a shaded band. Returns, per panel, the means as drawn (read back from the
-    axes), in the order of ``summary``.
+    (the issue's bar for a gain) a shaded band; ``teacher`` ({"miou", "lidarseg"}) adds the teacher's
+    value as a dotted line. Returns, per panel, the means as drawn (read back from the axes), in the
+    order of ``summary``.
     """
     names = list(summary)
     fig, axes = plt.subplots(1, 2, figsize=(11, 0.36 * len(names) + 1.4), sharey=True, squeeze=False)
@@ -102,6 +103,8 @@ def ablation_figure(summary: dict, out: Path, title: str = "") -> dict[str, list
             bm, bs = means[names.index("baseline")], stds[names.index("baseline")]
             ax.axvline(bm, color="0.3", ls="--", lw=1)
             ax.axvspan(bm - 2 * bs, bm + 2 * bs, color="0.5", alpha=0.2, lw=0)
+        if teacher is not None:
+            ax.axvline(teacher[key], color="tab:red", ls=":", lw=1.2, label="teacher")
         for yi, n in zip(y, names):
             v = [x for x in summary[n].get(key, []) if x == x]
             ax.plot(v, [yi] * len(v), ".", color="0.35" if n == "baseline" else "tab:blue", ms=5, alpha=0.7)
@@ -112,7 +115,7 @@ def ablation_figure(summary: dict, out: Path, title: str = "") -> dict[str, list
     axes[0, 0].set_yticks(y)
     axes[0, 0].set_yticklabels([f"{n} ({len(summary[n].get('miou', []))})" for n in names], fontsize=8)
     axes[0, 0].set_ylim(-0.6, len(names) - 0.4)
-    legend = "mean ± sample std over seeds (dots: seeds; band: baseline ± 2 std)"
+    legend = "mean ± sample std over seeds (dots: seeds; band: baseline ± 2 std" + ("; dotted: teacher)" if teacher else ")")
     fig.suptitle(f"{title}: {legend}" if title else legend, fontsize=9)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110, bbox_inches="tight")
