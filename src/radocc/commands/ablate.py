@@ -355,6 +355,9 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
             return "-"
         return f"{m:.2f} ± {sd:.2f}" if sd == sd else f"{m:.2f}"
 
+    def diff(v, b):
+        return f"{v - b:+.2f}" if v == v and b == b else "-"
+
     base = ms([r["miou"] for r in rows.get("baseline", [])])[0]
     base_l = ms([r["lidarseg_miou"] for r in rows.get("baseline", [])])[0]
     out = {}
@@ -365,8 +368,8 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
              head, "|" + " --- |" * head.count(" |")]
     if teacher is not None:
         lines.append(f"| teacher | the frozen LiDAR + camera teacher every distiller learns from | 0 | {teacher['miou']:.2f} | "
-                     f"{teacher['miou'] - base:+.2f} | {teacher['lidarseg_miou']:.2f} | "
-                     f"{teacher['lidarseg_miou'] - base_l:+.2f} | - |")
+                     f"{diff(teacher['miou'], base)} | {teacher['lidarseg_miou']:.2f} | "
+                     f"{diff(teacher['lidarseg_miou'], base_l)} | - |")
 
     def closed(v, b, t):  # no gap to close where the teacher is not above the baseline
         return f"{100 * (v - b) / (t - b):.0f}%" if v == v and b == b and t - b > 1e-9 else "-"
@@ -378,10 +381,10 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
         out[name] = {"seeds": seeds, "miou_mean": m, "miou_std": sd, "lidarseg_mean": lm, "lidarseg_std": lsd,
                      "miou": [r["miou"] for r in rs], "lidarseg": [r["lidarseg_miou"] for r in rs]}
         other = name != "baseline"
-        delta = f"{m - base:+.2f}" if base == base and m == m and other else "-"
+        delta = diff(m, base) if other else "-"
         line = f"| {name} | {variants[name].get('about', '')} | {','.join(map(str, seeds))} | {fmt(m, sd)} | {delta} | {fmt(lm, lsd)} |"
         if teacher is not None:
-            dl = f"{lm - base_l:+.2f}" if base_l == base_l and lm == lm and other else "-"
+            dl = diff(lm, base_l) if other else "-"
             gap = (f"{closed(m, base, teacher['miou'])} / {closed(lm, base_l, teacher['lidarseg_miou'])}"
                    if other else "-")
             line += f" {dl} | {gap} |"
