@@ -76,11 +76,11 @@ def test_teacher_evaluation_is_cached_beside_it_until_it_or_the_index_changes(tm
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     assert teacher_eval(t, a, "val")["miou"] == 31.0
     assert teacher_eval(t, a, "val")["miou"] == 31.0 and len(calls) == 1  # cached in teacher/eval-val.json
-    assert teacher_eval(t, b, "val", compute=False) is None  # another index: not the cached one
-    assert teacher_eval(t, a, "val", rayiou=True)["miou"] == 32.0  # RayIoU asked, none cached
-    assert teacher_eval(t, a, "val")["rayiou"] == {"rayiou": 1.0} and len(calls) == 2  # a superset serves
+    assert teacher_eval(t, b, "val")["miou"] == 32.0 and calls[-1][0] == str(b.resolve())  # another index
+    assert teacher_eval(t, a, "val", rayiou=True)["miou"] == 33.0  # RayIoU asked, none cached
+    assert teacher_eval(t, a, "val")["rayiou"] == {"rayiou": 1.0} and len(calls) == 3  # a superset serves
     os.utime(t, ns=(t.stat().st_atime_ns, t.stat().st_mtime_ns + 10**9))
-    assert teacher_eval(t, a, "val")["miou"] == 33.0  # a new checkpoint
+    assert teacher_eval(t, a, "val")["miou"] == 34.0  # a new checkpoint
     assert calls[-1] == (str(a.resolve()), False)
 
 

@@ -315,10 +315,10 @@ def ensure_eval(meta: dict, run_dir: Path, eval_index: Path, split: str, **kw) -
     return meta["evals"][key]
 
 
-def teacher_eval(teacher: Path, eval_index: Path, split: str, rayiou: bool = False, compute: bool = True) -> dict | None:
+def teacher_eval(teacher: Path, eval_index: Path, split: str, rayiou: bool = False) -> dict:
     """The frozen teacher's evaluation on ``(eval_index, split)``, cached beside its checkpoint in
     ``eval-<split>.json`` and computed again when the checkpoint (its mtime) or the index changes, or
-    when RayIoU is asked for and the cached one has none. ``compute=False``: the cached one or None."""
+    when RayIoU is asked for and the cached one has none."""
     from radocc.engine.run import evaluate
 
     teacher, index = Path(teacher), str(Path(eval_index).resolve())
@@ -329,8 +329,6 @@ def teacher_eval(teacher: Path, eval_index: Path, split: str, rayiou: bool = Fal
         if (res.get("ckpt_mtime") == teacher.stat().st_mtime and res.get("eval_index", index) == index
                 and (not rayiou or "rayiou" in res)):
             return res
-    if not compute:
-        return None
     res = dict(evaluate(teacher, index, split, rayiou=rayiou, progress=False), ckpt_mtime=teacher.stat().st_mtime,
                eval_index=index)
     path.write_text(json.dumps(res))
