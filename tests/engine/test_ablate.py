@@ -237,8 +237,9 @@ def test_pretrain_variants_share_one_pretraining_per_backbone(tmp_path):
 
 @pytest.mark.slow
 def test_study_pretrains_once_for_the_teacher_and_every_student(world, tmp_path, capsys):
-    """`radocc study` (= `radocc ablate --pretrain` on the study world): one pretraining, loaded by the
-    teacher's camera branch and by each student; a second sitting trains nothing."""
+    """`radocc study` (= `radocc ablate --pretrain` on the study world): one pretraining, loaded by each
+    student and by the teacher's camera branch, the teacher trained only once a distiller needs it; a
+    sitting with everything cached trains nothing."""
     from radocc.cli import main
     from radocc.engine.run import load_checkpoint
 
@@ -251,14 +252,23 @@ def test_study_pretrains_once_for_the_teacher_and_every_student(world, tmp_path,
     assert main(argv) == 0
     first = capsys.readouterr().out
     assert "about" in first.splitlines()[0] and "min on a 2-core CPU" in first.splitlines()[0]
+    assert "(pretrain, baseline)" in first.splitlines()[0]  # no teacher in the estimate
+    assert not (out / "teacher").exists()  # no distiller in the sitting: no teacher trained
     (pre,) = list((out / "pretrain").glob("*/last.ckpt"))
-    tcfg, _, _ = load_checkpoint(out / "teacher" / "last.ckpt")
     scfg, _, _ = load_checkpoint(out / "runs" / "baseline-s0" / "last.ckpt")
-    assert tcfg.teacher.pretrained == str(pre) and scfg.student.pretrained == str(pre)
+    assert scfg.student.pretrained == str(pre)
     assert scfg.student.decoder == "bev_unet" and scfg.student.neck_stride == 8
+    # a distiller joins: the teacher is trained from the same pretraining, the baseline is reused
+    argv[argv.index("baseline")] = "baseline,rsc"
     assert main(argv) == 0
     second = capsys.readouterr().out
-    assert "baseline seed 0: cached" in second and "training" not in second and "pretraining" not in second
+    assert "(teacher, distill)" in second.splitlines()[0] and "pretraining" not in second
+    assert "baseline seed 0: cached" in second and "rsc seed 0: training" in second
+    tcfg, _, _ = load_checkpoint(out / "teacher" / "last.ckpt")
+    assert tcfg.teacher.pretrained == str(pre) and list((out / "pretrain").glob("*/last.ckpt")) == [pre]
+    assert main(argv) == 0
+    third = capsys.readouterr().out
+    assert "rsc seed 0: cached" in third and "training" not in third and "pretraining" not in third
 
 
 def test_a_cached_pretraining_of_another_world_is_refused(tmp_path):

@@ -3,7 +3,8 @@
 Variants come from ``configs/ablations.toml`` (a stage plus [train] and [student] overrides). Every (variant, seed)
 run lives in ``OUT/runs/<variant>-s<seed>/`` with its resolved config (``config.json``), its
 checkpoint and its evaluations (``eval-<split>.json``); a finished run or evaluation is never redone,
-so the table can be filled over several sittings. All students share one frozen teacher. The table
+so the table can be filled over several sittings. All students share one frozen teacher, trained only
+when a variant of the sitting distils from it. The table
 (``OUT/ablation.md`` / ``.json``, a dot plot in ``.png``) gives mean and sample standard deviation over the seeds that are done.
 """
 from __future__ import annotations
@@ -153,6 +154,12 @@ def with_pretrain(variant: dict, base, out: Path) -> dict:
         return variant
     _, ckpt = pretrain_ckpt(base, variant, out)
     return dict(variant, student=dict(variant.get("student", {}), pretrained=str(ckpt)))
+
+
+def distils(name: str, variants: dict) -> bool:
+    """Whether training variant ``name`` needs the teacher: it distils, or the run it starts from does."""
+    v = variants[name]
+    return v["stage"] == "distill" or ("init" in v and distils(v["init"], variants))
 
 
 def ensure_pretrain(base, variant: dict, world: Path, out: Path, prefix: str = "", progress: bool = True) -> Path:
@@ -424,7 +431,7 @@ def run(args: argparse.Namespace) -> int:
     steps = args.steps or base.train.max_steps
     teacher = Path(args.teacher) if args.teacher else out / "teacher" / "last.ckpt"
     started = time.perf_counter()
-    if not _done(teacher, 1):
+    if any(distils(n, variants) for n in names) and not _done(teacher, 1):
         tcfg = dataclasses.replace(base, train=dataclasses.replace(base.train, max_steps=steps, seed=0))
         if pretrained:
             pre = ensure_pretrain(base, {"pretrain": True}, world, out, progress=not args.quiet)

@@ -1,6 +1,6 @@
 """``radocc study``: the [regime] experiment. The ``study`` world (4x the demo's training frames),
 ``radocc pretrain`` of the ``study`` preset's backbone + neck on its training images, a teacher whose
-camera branch starts from it, then students (each from the pretrained backbone) of a variant group,
+camera branch starts from it (when a variant distils), then students (each from the pretrained backbone) of a variant group,
 evaluated on the held-out scenes and tabulated with mean ± std over seeds. Every stage is cached
 (the world is resumable per scene, pretraining and runs like ``radocc ablate``'s)."""
 from __future__ import annotations
@@ -30,8 +30,10 @@ def run(args: argparse.Namespace) -> int:
     todo = []
     if not (world / VERSION / "scene.json").exists():
         todo.append(("world", 1))
-    if not (out / "teacher" / "last.ckpt").exists():
-        todo += [("pretrain", 1), ("teacher", 1)]
+    if not list((out / "pretrain").glob("*/last.ckpt")):
+        todo.append(("pretrain", 1))
+    if any(ablate.distils(n, variants) for n in names) and not (out / "teacher" / "last.ckpt").exists():
+        todo.append(("teacher", 1))
     runs = [(n, s) for n in names for s in seeds if not (out / "runs" / f"{n}-s{s}" / "last.ckpt").exists()]
     todo += [(_stage_kind(variants[n]), 1) for n, _ in runs]
     est = sum(STAGE_MINUTES[k] * n for k, n in todo)
