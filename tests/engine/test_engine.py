@@ -120,6 +120,18 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
         drv = r[name]["driveable_surface"]
         assert drv["voxels"] > 0 and 0 <= drv["right"] + drv["free"] <= 1 and 0 <= drv["p_gt"] <= 1
     assert r["teacher"]["driveable_surface"]["voxels"] == r["baseline"]["driveable_surface"]["voxels"]
+    # --ranges: the same voxels split by distance from the ego car; ranges covering the grid add up to the whole
+    rr = class_reach({"baseline": str(b_ckpt)}, index, "val", ("driveable_surface", "car"), max_samples=2,
+                     ranges=(0, 10, 1000))
+    for cls in ("driveable_surface", "car"):
+        whole, parts = rr["baseline"][cls], rr["baseline"][cls]["by_range"]
+        assert list(parts) == ["0-10", "10-1000"] and whole["voxels"] == r["baseline"][cls]["voxels"]
+        assert sum(v["voxels"] for v in parts.values()) == whole["voxels"]
+        for key in ("right", "free", "p_gt"):
+            assert sum(v[key] * v["voxels"] for v in parts.values()) == pytest.approx(whole[key] * whole["voxels"])
+    assert 0 < parts["0-10"]["voxels"] or 0 < parts["10-1000"]["voxels"]
+    with pytest.raises(ValueError, match="ranges must be at least two ascending"):
+        class_reach({"baseline": str(b_ckpt)}, index, "val", ("car",), ranges=(10, 5))
 
 
 def test_loader_processes_change_the_speed_not_the_weights(world, tmp_path):

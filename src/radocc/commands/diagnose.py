@@ -19,6 +19,7 @@ def run(args: argparse.Namespace) -> int:
         lift_depth,
         lift_reach_table,
         loss_balance,
+        reach_range_table,
         reach_table,
     )
 
@@ -61,10 +62,14 @@ def run(args: argparse.Namespace) -> int:
         print(depth_table(res))
         return _write_json(args, res)
     if args.reach:
-        res = class_reach(ckpts, args.data, args.split, args.classes.split(","), max_samples=args.samples)
+        ranges = tuple(float(r) for r in args.ranges.split(",")) if args.ranges else None
+        res = class_reach(ckpts, args.data, args.split, args.classes.split(","), max_samples=args.samples, ranges=ranges)
         print(f"voxels of each class inside mask_camera ({args.split}, {args.samples} samples): "
               "predicted right / predicted free / mean predicted probability of the class\n")
         print(reach_table(res))
+        if ranges:
+            print("by horizontal distance of the voxel centre from the ego origin\n")
+            print(reach_range_table(res))
         return _write_json(args, res)
     res = diagnose(ckpts, args.data, args.split, teacher=args.teacher, num_rays=args.rays, max_samples=args.samples)
     print(diagnose_table(res))
@@ -118,6 +123,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--by-class", action="store_true",
                    help="with --depth: also a row per lidarseg class (the class of the patch's nearest lidarseg point)")
     p.add_argument("--classes", default="car,manmade,vegetation", help="with --reach: comma-separated Occ3D class names")
+    p.add_argument("--ranges", default=None, metavar="M,M,...",
+                   help="with --reach: also per range of horizontal distance from the ego car, edges in metres (e.g. 0,8,14,20,30)")
     p.add_argument("--lift-reach", default=None, metavar="K,K,...",
                    help="instead (no --ckpt): share of each class's voxels the student's lift reaches, per lift_upsample")
     p.add_argument("--config", default="tiny", help="with --lift-reach: the preset")

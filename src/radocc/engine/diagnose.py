@@ -275,10 +275,14 @@ def reach_counts(logits: Tensor, semantics: Tensor, mask: Tensor, class_ids: lis
 
 
 def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=REACH_CLASSES,
-                max_samples: int = 8) -> dict[str, dict[str, dict[str, float]]]:
+                max_samples: int = 8, ranges: tuple[float, ...] | None = None) -> dict[str, dict[str, dict]]:
     """Per checkpoint and class: over the class's voxels inside mask_camera, the share predicted as
     the class (``right``), the share predicted free (``free``) and the mean predicted probability of
     the class (``p_gt``) - does a model know an object is there even where the argmax says free?
+
+    With ``ranges`` (ascending edges in metres, e.g. ``(0, 8, 14, 20, 30)``) each class also gets
+    ``by_range``: the same counts for the voxels whose centre lies at a horizontal distance from the
+    ego origin in ``[edge_i, edge_i+1)``, keyed ``"lo-hi"`` - does a model lose an object near or far?
 
     Samples are spread evenly over the split (at most ``max_samples``).
     """
@@ -287,18 +291,33 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
     from radocc.engine.run import build_model, data_config, load_checkpoint
 
     ids = _class_index(classes)
-    out: dict[str, dict[str, dict[str, float]]] = {}
+    edges = list(ranges or ())
+    if edges and (len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])) or edges[0] < 0):
+        raise ValueError(f"ranges must be at least two ascending distances >= 0 in metres, got {edges}")
+    keys = [f"{a:g}-{b:g}" for a, b in zip(edges, edges[1:])]
+
+    def shares(acc: Tensor, j: int) -> dict[str, float]:
+        n = float(acc[0, j]) or 1.0
+        return {"voxels": float(acc[0, j]), "right": float(acc[1, j]) / n, "free": float(acc[2, j]) / n,
+                "p_gt": float(acc[3, j]) / n}
+
+    out: dict[str, dict[str, dict]] = {}
     for name, path in ckpts.items():
         cfg, stage, state = load_checkpoint(path)
         model = build_model(cfg, stage, state, where=str(path)).eval()
         ds = OccDataset(index, split, data_config(cfg, stage, False), train=False)
-        acc = torch.zeros(4, len(ids), dtype=torch.float64)  # voxels, right, free, summed p
+        dist = cfg.grid.build().centers()[..., :2].norm(dim=-1)  # (X, Y, Z) horizontal distance from the ego origin
+        acc = torch.zeros(1 + len(keys), 4, len(ids), dtype=torch.float64)  # [all, ranges...] x (voxels, right, free, summed p)
         for i in spread(len(ds), max_samples):
             b = collate([ds[i]])
-            acc += reach_counts(predict_logits(model, stage, b)[0], b["semantics"][0], b["mask_camera"][0], ids)
-        n = acc[0].clamp(min=1)
-        out[name] = {cls: {"voxels": float(acc[0, j]), "right": float(acc[1, j] / n[j]), "free": float(acc[2, j] / n[j]),
-                           "p_gt": float(acc[3, j] / n[j])} for j, cls in enumerate(classes)}
+            logits, sem, mask = predict_logits(model, stage, b)[0], b["semantics"][0], b["mask_camera"][0].bool()
+            acc[0] += reach_counts(logits, sem, mask, ids)
+            for r, (lo, hi) in enumerate(zip(edges, edges[1:])):
+                acc[1 + r] += reach_counts(logits, sem, mask & (dist >= lo) & (dist < hi), ids)
+        out[name] = {cls: shares(acc[0], j) for j, cls in enumerate(classes)}
+        for j, cls in enumerate(classes):
+            if keys:
+                out[name][cls]["by_range"] = {k: shares(acc[1 + r], j) for r, k in enumerate(keys)}
     return out
 
 
@@ -440,6 +459,19 @@ def reach_table(res: dict) -> str:
     for name, r in res.items():
         lines.append(f"| {name} | " + " | ".join(f"{100 * r[c]['right']:.0f}% / {100 * r[c]['free']:.0f}% / {r[c]['p_gt']:.2f}"
                                               for c in classes) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def reach_range_table(res: dict) -> str:
+    """The ``by_range`` counts of :func:`class_reach`: a row per model and range, right / free (voxels)."""
+    classes = list(next(iter(res.values())))
+    lines = ["| model | range (m) | " + " | ".join(f"{c}: right / free (voxels)" for c in classes) + " |",
+             "| --- | --- |" + " --- |" * len(classes)]
+    for name, r in res.items():
+        for k in r[classes[0]]["by_range"]:
+            cells = [r[c]["by_range"][k] for c in classes]
+            lines.append(f"| {name} | {k} | " + " | ".join(f"{100 * v['right']:.0f}% / {100 * v['free']:.0f}% ({v['voxels']:.0f})"
+                                                         for v in cells) + " |")
     return "\n".join(lines) + "\n"
 
 
