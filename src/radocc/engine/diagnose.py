@@ -294,7 +294,7 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
     edges = list(ranges or ())
     if edges and (len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])) or edges[0] < 0):
         raise ValueError(f"ranges must be at least two ascending distances >= 0 in metres, got {edges}")
-    keys = [f"{a:g}-{b:g}" for a, b in zip(edges, edges[1:])]
+    bounds = list(zip(edges, edges[1:]))
 
     def shares(acc: Tensor, j: int) -> dict[str, float]:
         n = float(acc[0, j]) or 1.0
@@ -307,17 +307,17 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
         model = build_model(cfg, stage, state, where=str(path)).eval()
         ds = OccDataset(index, split, data_config(cfg, stage, False), train=False)
         dist = cfg.grid.build().centers()[..., :2].norm(dim=-1)  # (X, Y, Z) horizontal distance from the ego origin
-        acc = torch.zeros(1 + len(keys), 4, len(ids), dtype=torch.float64)  # [all, ranges...] x (voxels, right, free, summed p)
+        bands = [torch.ones_like(dist, dtype=torch.bool)] + [(dist >= lo) & (dist < hi) for lo, hi in bounds]
+        acc = torch.zeros(len(bands), 4, len(ids), dtype=torch.float64)  # [all, ranges...] x (voxels, right, free, summed p)
         for i in spread(len(ds), max_samples):
             b = collate([ds[i]])
             logits, sem, mask = predict_logits(model, stage, b)[0], b["semantics"][0], b["mask_camera"][0].bool()
-            acc[0] += reach_counts(logits, sem, mask, ids)
-            for r, (lo, hi) in enumerate(zip(edges, edges[1:])):
-                acc[1 + r] += reach_counts(logits, sem, mask & (dist >= lo) & (dist < hi), ids)
+            for r, band in enumerate(bands):
+                acc[r] += reach_counts(logits, sem, mask & band, ids)
         out[name] = {cls: shares(acc[0], j) for j, cls in enumerate(classes)}
         for j, cls in enumerate(classes):
-            if keys:
-                out[name][cls]["by_range"] = {k: shares(acc[1 + r], j) for r, k in enumerate(keys)}
+            if bounds:
+                out[name][cls]["by_range"] = {f"{lo:g}-{hi:g}": shares(acc[1 + r], j) for r, (lo, hi) in enumerate(bounds)}
     return out
 
 
