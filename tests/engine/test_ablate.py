@@ -38,6 +38,8 @@ def test_student_overrides_are_checked_and_applied(tmp_path):
     cfg = variant_config(load_config("tiny"), variants["baseline_lift4_depth"], 1, 7, tmp_path)
     assert cfg.student.lift_upsample == 4 and cfg.train.lambda_depth == 0.05
     assert cfg.train.seed == 1 and cfg.train.max_steps == 7
+    # a variant about training length keeps its own max_steps over the sitting's
+    assert variant_config(load_config("study"), variants["baseline_steps1600"], 0, 7, tmp_path).train.max_steps == 1600
 
 
 def test_summary_is_mean_and_sample_std():

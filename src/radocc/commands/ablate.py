@@ -91,6 +91,9 @@ def variant_student(base, variant: dict) -> dict:
 
 
 def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
+    """The variant's resolved config: the preset, then its recipe, then its own [train] and [student]
+    fields, with ``seed`` and ``steps`` (the sitting's length, unless the variant sets ``max_steps``
+    itself: a variant about training length keeps it)."""
     from radocc.models.config import StudentConfig, TrainConfig, _build
 
     student = variant_student(base, variant)
@@ -100,7 +103,7 @@ def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
 
         train.update(load_recipe(variant["recipe"]))
     train.update(variant.get("train", {}))
-    train.update(seed=seed, max_steps=steps)
+    train.update(seed=seed, max_steps=variant.get("train", {}).get("max_steps", steps))
     if train.get("segments") == "slic":
         train["segments"] = str(world / "segments-slic")
     return dataclasses.replace(base, recipe=variant.get("recipe", base.recipe), train=_build(TrainConfig, train, "variant"),
@@ -254,6 +257,7 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
         variant = with_pretrain(variant, base, out)
         init_stamp += "|pretrain " + teacher_stamp(pre)
     cfg = variant_config(base, variant, seed, steps, world)
+    steps = cfg.train.max_steps  # a variant's own max_steps wins over the sitting's
     if cfg.train.segments.endswith("segments-slic") and variant["stage"] == "distill":
         ensure_slic(world)
     cfg_json = json.dumps(dataclasses.asdict(cfg), sort_keys=True)

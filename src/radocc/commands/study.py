@@ -35,7 +35,8 @@ def run(args: argparse.Namespace) -> int:
     if any(ablate.distils(n, variants) for n in names) and not (out / "teacher" / "last.ckpt").exists():
         todo.append(("teacher", 1))
     runs = [(n, s) for n in names for s in seeds if not (out / "runs" / f"{n}-s{s}" / "last.ckpt").exists()]
-    todo += [(_stage_kind(variants[n]), 1) for n, _ in runs]
+    # a variant that sets its own length (max_steps) costs in proportion to the preset's 800 steps
+    todo += [(_stage_kind(variants[n]), variants[n].get("train", {}).get("max_steps", 800) / 800) for n, _ in runs]
     est = sum(STAGE_MINUTES[k] * n for k, n in todo)
     print(f"radocc study: {len(names)} variant(s) x {len(seeds)} seed(s) in {out}; about {est:.0f} min on a 2-core CPU "
           f"for what is not cached ({', '.join(k for k, _ in todo) or 'nothing'})", flush=True)
