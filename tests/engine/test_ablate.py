@@ -294,6 +294,28 @@ def test_study_estimates_every_variant_from_a_measured_stage_time():
     assert kinds["authors_r50"] == "distill_authors" and kinds["prob_kd"] == "distill" and kinds["baseline_ema"] == "baseline"
 
 
+def test_study_estimate_counts_each_pretraining_and_a_variants_own_length(tmp_path):
+    """A variant with its own [pretrain] table needs its own pretraining even where the preset's is
+    cached; a variant of twice the preset's steps counts twice a run; the teacher (and its
+    pretraining) only where a variant distils."""
+    from radocc.commands.ablate import pretrain_ckpt
+    from radocc.commands.study import stages_to_run
+    from radocc.models import load_config
+
+    variants, _ = load_variants(VARIANTS)
+    base = load_config("study")
+    world, out = tmp_path / "world", tmp_path / "out"
+    preset_ckpt = pretrain_ckpt(base, {"pretrain": True}, out)[1]
+    preset_ckpt.parent.mkdir(parents=True)
+    preset_ckpt.write_bytes(b"")  # the preset's pretraining cached
+    assert stages_to_run(base, ["baseline"], variants, ["0"], out, world) == [("world", 1), ("baseline", 1.0)]
+    assert stages_to_run(base, ["baseline_ptdepth", "baseline_steps1600"], variants, ["0"], out, world) == [
+        ("world", 1), ("pretrain", 1), ("baseline", 1.0), ("baseline", 2.0)]
+    preset_ckpt.unlink()
+    assert stages_to_run(base, ["prob_kd"], variants, ["0", "1"], out, world) == [
+        ("world", 1), ("pretrain", 1), ("teacher", 1), ("distill", 1.0), ("distill", 1.0)]
+
+
 def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, capsys):
     """`radocc ablate` / `study` continue a run killed mid-way (train(resume=True), which the engine
     tests check gives the uninterrupted run's weights) instead of training it anew."""

@@ -21,22 +21,14 @@ def run(args: argparse.Namespace) -> int:
     from radocc.commands import ablate
     from radocc.data.index import build_index
     from radocc.data.synth import PRESETS, VERSION, synthesize
+    from radocc.models import load_config
 
     out = Path(args.out)
     world = Path(args.world) if args.world else out / "world"
     variants, groups = ablate.load_variants(args.variants_file)
     names = ablate.variant_names(args.variants, variants, groups)
     seeds = args.seeds.split(",")
-    todo = []
-    if not (world / VERSION / "scene.json").exists():
-        todo.append(("world", 1))
-    if not list((out / "pretrain").glob("*/last.ckpt")):
-        todo.append(("pretrain", 1))
-    if any(ablate.distils(n, variants) for n in names) and not (out / "teacher" / "last.ckpt").exists():
-        todo.append(("teacher", 1))
-    runs = [(n, s) for n in names for s in seeds if not (out / "runs" / f"{n}-s{s}" / "last.ckpt").exists()]
-    # a variant that sets its own length (max_steps) costs in proportion to the preset's 800 steps
-    todo += [(_stage_kind(variants[n]), variants[n].get("train", {}).get("max_steps", 800) / 800) for n, _ in runs]
+    todo = stages_to_run(load_config(args.config), names, variants, seeds, out, world)
     est = sum(STAGE_MINUTES[k] * n for k, n in todo)
     print(f"radocc study: {len(names)} variant(s) x {len(seeds)} seed(s) in {out}; about {est:.0f} min on a 2-core CPU "
           f"for what is not cached ({', '.join(k for k, _ in todo) or 'nothing'})", flush=True)
@@ -56,6 +48,29 @@ def run(args: argparse.Namespace) -> int:
     rc = ablate.run(ns)
     print(f"radocc study: {(time.perf_counter() - t0) / 60:.1f} min in all this sitting")
     return rc
+
+
+def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out: Path, world: Path) -> list[tuple[str, float]]:
+    """The stages a sitting will run that are not cached, each as (STAGE_MINUTES key, multiple): the
+    world; each distinct pretraining the sitting's students (every one pretrained, a variant's own
+    ``pretrain`` table giving its own) and the teacher (the preset's) use; the teacher when a variant
+    distils; each run, a variant with its own ``max_steps`` in proportion to the preset's."""
+    from radocc.commands import ablate
+    from radocc.data.synth import VERSION
+
+    todo: list[tuple[str, float]] = []
+    if not (world / VERSION / "scene.json").exists():
+        todo.append(("world", 1))
+    runs = [(n, s) for n in names for s in seeds if not (out / "runs" / f"{n}-s{s}" / "last.ckpt").exists()]
+    needs_teacher = any(ablate.distils(n, variants) for n in names) and not (out / "teacher" / "last.ckpt").exists()
+    users = [dict(variants[n], pretrain=variants[n].get("pretrain", True)) for n, _ in runs]
+    pretrainings = {ablate.pretrain_ckpt(base, v, out)[1] for v in users + ([{"pretrain": True}] if needs_teacher else [])}
+    todo += [("pretrain", 1) for ckpt in sorted(pretrainings) if not ckpt.exists()]
+    if needs_teacher:
+        todo.append(("teacher", 1))
+    per = base.train.max_steps
+    todo += [(_stage_kind(variants[n]), variants[n].get("train", {}).get("max_steps", per) / per) for n, _ in runs]
+    return todo
 
 
 def _stage_kind(variant: dict) -> str:
