@@ -505,7 +505,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--teacher", default=None, help="frozen teacher checkpoint (default: OUT/teacher, trained if absent)")
     p.add_argument("--out", default="outputs/demo", help="holds teacher/ and runs/ (the demo's by default)")
     p.add_argument("--config", default="tiny")
-    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--steps", type=int, default=None,
+                   help="training steps per model (default: the preset's; a variant that sets max_steps keeps its own)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--table", default=None, help="table file stem (default: ablation)")
     p.add_argument("--variants-file", default=str(default_file))

@@ -88,7 +88,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default="study")
     p.add_argument("--variants", default="study", help="variant or group names of configs/ablations.toml")
     p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--steps", type=int, default=None, help="training steps per model (default: the preset's)")
+    p.add_argument("--steps", type=int, default=None, help="training steps per model (default: the preset's; a variant that sets max_steps keeps its own)")
     p.add_argument("--seed", type=int, default=0, help="the world's seed")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--table", default="study", help="table file stem in OUT")
