@@ -90,6 +90,17 @@ def variant_student(base, variant: dict) -> dict:
     return {**_tuples_to_lists(dataclasses.asdict(base.student)), **variant.get("student", {})}
 
 
+def variant_steps(variant: dict, steps: int) -> int:
+    """A run's length: the sitting's ``steps``, unless the variant sets its own ``max_steps``."""
+    return variant.get("train", {}).get("max_steps", steps)
+
+
+def pretrained_variants(variants: dict) -> dict:
+    """Every variant with ``pretrain`` on (``radocc ablate --pretrain`` / ``radocc study``), a variant's own
+    ``pretrain`` table kept."""
+    return {n: dict(v, pretrain=v.get("pretrain", True)) for n, v in variants.items()}
+
+
 def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
     """The variant's resolved config: the preset, then its recipe, then its own [train] and [student]
     fields, with ``seed`` and ``steps`` (the sitting's length, unless the variant sets ``max_steps``
@@ -103,7 +114,7 @@ def variant_config(base, variant: dict, seed: int, steps: int, world: Path):
 
         train.update(load_recipe(variant["recipe"]))
     train.update(variant.get("train", {}))
-    train.update(seed=seed, max_steps=variant.get("train", {}).get("max_steps", steps))
+    train.update(seed=seed, max_steps=variant_steps(variant, steps))
     if train.get("segments") == "slic":
         train["segments"] = str(world / "segments-slic")
     return dataclasses.replace(base, recipe=variant.get("recipe", base.recipe), train=_build(TrainConfig, train, "variant"),
@@ -424,7 +435,7 @@ def run(args: argparse.Namespace) -> int:
     names = variant_names(args.variants, variants, groups)
     pretrained = getattr(args, "pretrain", False)
     if pretrained:  # every student (and the teacher's camera branch) from `radocc pretrain`
-        variants = {n: dict(v, pretrain=v.get("pretrain", True)) for n, v in variants.items()}
+        variants = pretrained_variants(variants)
     seeds = [int(s) for s in args.seeds.split(",")]
     world, out = Path(args.world), Path(args.out)
     index = world / "index.json"

@@ -63,13 +63,14 @@ def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out:
         todo.append(("world", 1))
     runs = [(n, s) for n in names for s in seeds if not (out / "runs" / f"{n}-s{s}" / "last.ckpt").exists()]
     needs_teacher = any(ablate.distils(n, variants) for n in names) and not (out / "teacher" / "last.ckpt").exists()
-    users = [dict(variants[n], pretrain=variants[n].get("pretrain", True)) for n, _ in runs]
+    pre = ablate.pretrained_variants(variants)
+    users = [pre[n] for n, _ in runs]
     pretrainings = {ablate.pretrain_ckpt(base, v, out)[1] for v in users + ([{"pretrain": True}] if needs_teacher else [])}
     todo += [("pretrain", 1) for ckpt in sorted(pretrainings) if not ckpt.exists()]
     if needs_teacher:
         todo.append(("teacher", 1))
     per = base.train.max_steps
-    todo += [(_stage_kind(variants[n]), variants[n].get("train", {}).get("max_steps", per) / per) for n, _ in runs]
+    todo += [(_stage_kind(variants[n]), ablate.variant_steps(variants[n], per) / per) for n, _ in runs]
     return todo
 
 
