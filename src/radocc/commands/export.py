@@ -2,19 +2,38 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+
+def _student(args: argparse.Namespace):
+    """The student to export and its config: from a radocc checkpoint (its own config; ``--config`` is
+    not needed), or ``--config``'s student with a plain state dict (``--ckpt``) or random weights."""
+    from radocc.engine.run import build_model, load_checkpoint, load_state
+    from radocc.models import build_student, load_config
+    from radocc.models.layers import load_checkpoint_file, read_state_dict
+
+    if args.ckpt and Path(args.ckpt).suffix == ".ckpt":
+        hp = load_checkpoint_file(args.ckpt).get("hyper_parameters", {})
+        if "config" in hp:
+            cfg, stage, state = load_checkpoint(args.ckpt)
+            if stage == "teacher":
+                raise ValueError(f"{args.ckpt}: a teacher checkpoint; radocc exports the camera-only student "
+                                 f"(a `radocc train --stage student` or `--stage distill` checkpoint)")
+            return build_model(cfg, stage, state, where=args.ckpt), cfg
+    if not args.config:
+        raise ValueError("--config is needed unless --ckpt is a radocc checkpoint (which carries its config)")
+    cfg = load_config(args.config)
+    student = build_student(cfg)
+    if args.ckpt:
+        load_state(student, read_state_dict(args.ckpt, "student"), cfg, "student", args.ckpt)
+    return student.eval(), cfg
 
 
 def run(args: argparse.Namespace) -> int:
     from radocc.data.cameras import nuscenes_rig
-    from radocc.models import build_student, load_config
     from radocc.models.export import export_student
 
-    cfg = load_config(args.config)
-    student = build_student(cfg)
-    if args.ckpt:
-        from radocc.models.layers import load_weights
-
-        load_weights(student, args.ckpt, "student")
+    student, cfg = _student(args)
     h, w = cfg.student.image_size
     K, T = nuscenes_rig(h, w)
     fmt = "pt2" if args.pt2 else "onnx"
@@ -25,8 +44,9 @@ def run(args: argparse.Namespace) -> int:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="export the camera-only student (ONNX by default)")
-    p.add_argument("--config", required=True)
-    p.add_argument("--ckpt", default=None, help="student weights (state dict, loaded with weights_only)")
+    p.add_argument("--config", default=None, help="the student's preset (not needed with a radocc checkpoint)")
+    p.add_argument("--ckpt", default=None, help="a `radocc train` checkpoint (student or distill stage; its config is "
+                   "used) or a plain student state dict (with --config), loaded with weights_only")
     p.add_argument("--out", required=True)
     g = p.add_mutually_exclusive_group()
     g.add_argument("--onnx", action="store_true", help="ONNX through torch.export (default)")

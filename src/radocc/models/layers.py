@@ -9,18 +9,48 @@ import torch.nn.functional as F
 from torch import Tensor
 
 
-def load_weights(module: nn.Module, path: str | None, what: str) -> None:
-    """Load a state dict from a local path (weights_only); nothing is downloaded."""
-    if path is None:
-        return
+def read_state_dict(path: str | Path, what: str) -> dict[str, Tensor]:
+    """The tensors of a local weights file: a ``.safetensors`` file (timm's Hugging Face format) or a
+    ``torch.save`` file loaded with ``weights_only=True``, unwrapped from a ``state_dict`` / ``model``
+    entry (mmdet, timm and Lightning checkpoints). Nothing is downloaded."""
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"{what} weights not found: {p} (radocc downloads nothing; pass a local .pth)")
-    state = torch.load(p, map_location="cpu", weights_only=True)
-    state = state.get("state_dict", state) if isinstance(state, dict) else state
-    missing, unexpected = module.load_state_dict(state, strict=False)
-    if len(missing) > 0.5 * len(module.state_dict()):
-        raise ValueError(f"{p}: does not fit the {what} ({len(missing)} missing keys, e.g. {missing[:3]})")
+        raise FileNotFoundError(f"{what} weights not found: {p} (radocc downloads nothing; pass a local .pth or .safetensors)")
+    if p.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(p))
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise ValueError(f"{p}: refused: not loadable with weights_only=True ({type(err).__name__}); "
+                         f"radocc never unpickles arbitrary objects") from err
+    for key in ("state_dict", "model"):
+        if isinstance(state, dict) and isinstance(state.get(key), dict):
+            state = state[key]
+    if not isinstance(state, dict):
+        raise ValueError(f"{p}: holds a {type(state).__name__}, not a state dict of {what} weights")
+    return state
+
+
+def load_weights(module: nn.Module, path: str | None, what: str, unused: tuple[str, ...] = (), filter_fn=None) -> None:
+    """Load backbone weights from a local file into ``module``, strictly: every key of the module must
+    be in the file with its shape (BatchNorm's ``num_batches_tracked`` may be absent, as in
+    torchvision's ImageNet files), and the file may hold other keys only under the ``unused`` prefixes
+    (the classifier the backbone does not use); otherwise refused, listing the first differing keys and
+    shapes. ``filter_fn(state, module)`` converts a checkpoint first (timm's, for Swin)."""
+    if path is None:
+        return
+    state = read_state_dict(path, what)
+    if filter_fn is not None:
+        state = filter_fn(state, module)
+    state = {k: v for k, v in state.items() if not k.startswith(unused)} if unused else state
+    own = {k: v for k, v in module.state_dict().items() if not k.startswith(unused)}
+    own_check = {k: v for k, v in own.items() if not (k.endswith("num_batches_tracked") and k not in state)}
+    parts = state_mismatches(own_check, state, name=what)
+    if parts:
+        raise ValueError(f"{path}: does not fit the {what} backbone:\n  " + "\n  ".join(parts))
+    module.load_state_dict(state, strict=False)  # strict above; False only lets num_batches_tracked keep its own
 
 
 def load_checkpoint_file(path: str | Path, missing_hint: str = "") -> dict:
@@ -64,7 +94,7 @@ class ImageBackbone(nn.Module):
             import torchvision
 
             net = getattr(torchvision.models, name)(weights=None)
-            load_weights(net, weights, name)
+            load_weights(net, weights, name, unused=("fc.",))
             self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2)
             self.c4, self.c5 = net.layer3, net.layer4
             ch = [m.conv3.out_channels if hasattr(m, "conv3") else m.conv2.out_channels
@@ -75,7 +105,8 @@ class ImageBackbone(nn.Module):
 
             net = timm.create_model(name, pretrained=False, features_only=True, out_indices=(1, 2, 3) if c3 else (2, 3),
                                     img_size=tuple(image_size))
-            load_weights(net, weights, name)
+            if weights is not None:
+                _load_timm_features(net, name, weights, tuple(image_size))
             self.net, self.kind = net, "swin"
             self.out_channels = list(net.feature_info.channels())
         else:
@@ -87,6 +118,24 @@ class ImageBackbone(nn.Module):
             c4 = self.c4(c3)
             return (c3, c4, self.c5(c4)) if self.with_c3 else (c4, self.c5(c4))
         return tuple(f.permute(0, 3, 1, 2).contiguous() for f in self.net(x))  # timm swin is NHWC
+
+
+def _load_timm_features(net: nn.Module, name: str, weights: str, image_size: tuple[int, int]) -> None:
+    """Swin ImageNet weights (timm's or Microsoft's layout) into timm's ``features_only`` net: loaded
+    strictly into the whole model first, through timm's own checkpoint converter (which also resizes the
+    patch embedding and relative-position tables), then copied into the features net, whose module
+    names flatten ``layers.N`` into ``layers_N``."""
+    import timm
+    from timm.models.swin_transformer import checkpoint_filter_fn
+
+    full = timm.create_model(name, pretrained=False, img_size=image_size)
+    load_weights(full, weights, name, unused=("head.",), filter_fn=checkpoint_filter_fn)
+    source = full.state_dict()
+    mapped = {}
+    for key in net.state_dict():
+        first, _, rest = key.partition(".")
+        mapped[key] = source[key] if key in source else source[first.replace("_", ".", 1) + "." + rest]
+    net.load_state_dict(mapped)
 
 
 class FPNNeck(nn.Module):
