@@ -31,3 +31,31 @@ def keep_freed_memory() -> bool:
         return False
     _DONE = bool(ok)
     return _DONE
+
+
+_NOISE = (
+    # radocc writes partial.json into a run folder before training, so Lightning always finds it non-empty
+    r"Checkpoint directory .* exists and is not empty",
+    # Lightning 2.6's own use of torch's pytree API, not radocc's
+    r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+)
+
+
+class _DropTip:
+    """A logging filter that drops Lightning's advertisement for its cloud logger."""
+
+    def filter(self, record) -> bool:
+        return not str(record.getMessage()).startswith("💡 Tip")
+
+
+def quiet_lightning() -> None:
+    """Keep the command line's output to what the user asked for: the warnings Lightning prints on every
+    radocc run that say nothing about it (above), and its cloud-logger tip. Called by the CLI only;
+    library users keep every warning."""
+    import logging
+    import warnings
+
+    for message in _NOISE:
+        warnings.filterwarnings("ignore", message=message)
+    for name in ("lightning.pytorch.utilities.rank_zero", "pytorch_lightning.utilities.rank_zero"):
+        logging.getLogger(name).addFilter(_DropTip())

@@ -21,9 +21,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from radocc._runtime import keep_freed_memory
+    from radocc._runtime import keep_freed_memory, quiet_lightning
 
     keep_freed_memory()
+    quiet_lightning()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
