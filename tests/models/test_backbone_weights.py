@@ -95,3 +95,17 @@ def test_export_takes_a_radocc_checkpoint_with_its_own_config(tmp_path):
         _student(argparse.Namespace(ckpt=str(tmp_path / "teacher.ckpt"), config=None))
     with pytest.raises(ValueError, match="--config is needed"):
         _student(argparse.Namespace(ckpt=None, config=None))
+
+
+def test_a_student_of_the_other_kind_is_refused_by_its_config_or_its_keys():
+    from radocc.engine.run import load_state
+    from radocc.models import build_student
+
+    cfg = _small_cfg()
+    model = build_student(cfg)
+    tpv = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, kind="tpv"))
+    with pytest.raises(ValueError, match=r'x.ckpt holds a TPV \(sparse-track\) student\'s weights; .* kind = "tpv"'):
+        load_state(model, model.state_dict(), cfg, "student", "x.ckpt", state_cfg=tpv)  # the config says, not the keys
+    with pytest.raises(ValueError, match=r"holds a TPV \(sparse-track\) student's weights"):
+        load_state(model, {"queries.bev": torch.zeros(1)}, cfg, "student", "plain.pth")  # a plain state dict: its keys
+    load_state(model, {k: v.clone() for k, v in model.state_dict().items()}, cfg, "student", "same.ckpt", state_cfg=cfg)

@@ -51,15 +51,21 @@ def build_model(cfg: ModelConfig, stage: str, state: dict | None = None, where: 
     (mismatches are listed, at most 8 of each kind)."""
     model = FusionTeacher(cfg) if stage == "teacher" else build_student(cfg)
     if state is not None:
-        load_state(model, state, cfg, stage, where)
+        load_state(model, state, cfg, stage, where, state_cfg=cfg)
     return model.eval()
 
 
-def load_state(model: torch.nn.Module, state: dict, cfg: ModelConfig, stage: str, where: str) -> None:
-    """Load ``state`` into ``model`` key for key and shape for shape, or raise listing the mismatches."""
+def load_state(model: torch.nn.Module, state: dict, cfg: ModelConfig, stage: str, where: str,
+               state_cfg: ModelConfig | None = None) -> None:
+    """Load ``state`` into ``model`` (built from ``cfg``) key for key and shape for shape, or raise
+    listing the mismatches; a student's weights of the other kind (dense LSS / sparse TPV) are refused
+    first, the kind read from ``state_cfg`` (the config ``state`` was trained with) or, for a plain
+    state dict, from its keys (only the TPV student has ``queries.``)."""
     from radocc.models.layers import state_mismatches
 
-    kinds = ["tpv" if any(k.startswith("queries.") for k in sd) else "lss" for sd in (state, model.state_dict())]
+    own = state_cfg.student.kind if state_cfg is not None else (
+        "tpv" if any(k.startswith("queries.") for k in state) else "lss")
+    kinds = [own, cfg.student.kind]
     if stage != "teacher" and kinds[0] != kinds[1]:
         name = {"tpv": "TPV (sparse-track)", "lss": "dense (LSS)"}
         raise ValueError(f"{where} holds a {name[kinds[0]]} student's weights; this {stage} model is a {name[kinds[1]]} "
@@ -241,7 +247,7 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
         if (istage == "teacher") != (stage == "teacher"):
             raise ValueError(f"{t.init_from}: init_from is a {istage!r} checkpoint; a {stage!r} run needs a "
                              f"{'teacher' if stage == 'teacher' else 'student'} one")
-        load_state(module.model, istate, cfg, stage, t.init_from)
+        load_state(module.model, istate, cfg, stage, t.init_from, state_cfg=icfg)
     last = out / "last.ckpt"
     start = 0
     if resume and last.exists():
