@@ -129,6 +129,8 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
         assert sum(v["voxels"] for v in parts.values()) == whole["voxels"]
         for key in ("right", "free", "p_gt"):
             assert sum(v[key] * v["voxels"] for v in parts.values()) == pytest.approx(whole[key] * whole["voxels"])
+        assert sum(v["predicted"] for v in parts.values()) == whole["predicted"]
+        assert 0 <= whole["on_free"] <= 1 - whole["precision"] + 1e-9
     assert 0 < parts["0-10"]["voxels"] or 0 < parts["10-1000"]["voxels"]
     with pytest.raises(ValueError, match="ranges must be at least two ascending"):
         class_reach({"baseline": str(b_ckpt)}, index, "val", ("car",), ranges=(10, 5))
@@ -494,8 +496,16 @@ def test_reach_counts_by_hand():
     c = reach_counts(logits, sem, mask, [0, 1])
     p_right = math.exp(3) / (math.exp(3) + 1 + math.e)
     p_free = 1 / (2 + math.e)  # softmax(0, 0, 1)[0]
-    torch.testing.assert_close(c[:, 0], torch.tensor([2.0, 1.0, 1.0, p_right + p_free], dtype=torch.float64))
-    torch.testing.assert_close(c[:, 1], torch.tensor([1.0, 0.0, 1.0, p_free], dtype=torch.float64))
+    torch.testing.assert_close(c[:4, 0], torch.tensor([2.0, 1.0, 1.0, p_right + p_free], dtype=torch.float64))
+    torch.testing.assert_close(c[:4, 1], torch.tensor([1.0, 0.0, 1.0, p_free], dtype=torch.float64))
+    torch.testing.assert_close(c[4:], torch.tensor([[1.0, 0.0], [0.0, 0.0]], dtype=torch.float64))  # (0, 0) said 0, rightly
+    # the precision side: voxels predicted as a class that are another class or free in the labels
+    sem = torch.tensor([[0, 2], [2, 1]]).view(2, 2, 1)  # 2 = free
+    logits[1, 0, 1, 0] = logits[1, 1, 0, 0] = logits[1, 1, 1, 0] = 3.0  # class 1 said at (0, 1), (1, 0), (1, 1)
+    mask = torch.ones(2, 2, 1, dtype=torch.bool)
+    c = reach_counts(logits, sem, mask, [0, 1])
+    torch.testing.assert_close(c[4:, 1], torch.tensor([3.0, 2.0], dtype=torch.float64))  # 3 said, 2 of them free
+    assert c[1, 1] == 1.0  # precision 1 / 3
 
 
 def test_class_push_by_hand():

@@ -65,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
         ranges = tuple(float(r) for r in args.ranges.split(",")) if args.ranges else None
         res = class_reach(ckpts, args.data, args.split, args.classes.split(","), max_samples=args.samples, ranges=ranges)
         print(f"voxels of each class inside mask_camera ({args.split}, {args.samples} samples): "
-              "predicted right / predicted free / mean predicted probability of the class\n")
+              "predicted right / predicted free / mean predicted probability of the class; then of the voxels predicted "
+              "as the class, the share that are it (precision) and, in brackets, the share that are free\n")
         print(reach_table(res))
         if ranges:
             print("by horizontal distance of the voxel centre from the ego origin\n")

@@ -256,21 +256,26 @@ def _class_index(names) -> list[int]:
 
 
 def reach_counts(logits: Tensor, semantics: Tensor, mask: Tensor, class_ids: list[int], free: int = -1) -> Tensor:
-    """(4, K) float64 sums over each class's voxels inside ``mask``: voxel count, predicted right,
-    predicted free, summed probability of the class.
+    """(6, K) float64 sums inside ``mask``: over each class's voxels, the voxel count, predicted right,
+    predicted free, summed probability of the class; then over the voxels *predicted* as the class,
+    their count and how many of them are free in the labels.
 
     Args:
         logits: (C+1, X, Y, Z); semantics: (X, Y, Z) int labels; mask: (X, Y, Z) bool.
     """
     prob, pred = logits.softmax(0), logits.argmax(0)
     free = free % logits.shape[0]
-    out = torch.zeros(4, len(class_ids), dtype=torch.float64)
+    mask = mask.bool()
+    out = torch.zeros(6, len(class_ids), dtype=torch.float64)
     for j, c in enumerate(class_ids):
-        sel = (semantics == c) & mask.bool()
+        sel = (semantics == c) & mask
         out[0, j] = sel.sum()
         out[1, j] = (sel & (pred == c)).sum()
         out[2, j] = (sel & (pred == free)).sum()
         out[3, j] = prob[c][sel].double().sum()
+        said = (pred == c) & mask
+        out[4, j] = said.sum()
+        out[5, j] = (said & (semantics == free)).sum()
     return out
 
 
@@ -278,7 +283,9 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
                 max_samples: int = 8, ranges: tuple[float, ...] | None = None) -> dict[str, dict[str, dict]]:
     """Per checkpoint and class: over the class's voxels inside mask_camera, the share predicted as
     the class (``right``), the share predicted free (``free``) and the mean predicted probability of
-    the class (``p_gt``) - does a model know an object is there even where the argmax says free?
+    the class (``p_gt``) - does a model know an object is there even where the argmax says free? - and,
+    over the voxels it predicts as the class, the share that are the class (``precision``) and the share
+    that are free in the labels (``on_free``) - is its IoU lost to misses or to voxels it paints?
 
     With ``ranges`` (ascending edges in metres, e.g. ``(0, 8, 14, 20, 30)``) each class also gets
     ``by_range``: the same counts for the voxels whose centre lies at a horizontal distance from the
@@ -297,9 +304,10 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
     bounds = list(zip(edges, edges[1:]))
 
     def shares(acc: Tensor, j: int) -> dict[str, float]:
-        n = float(acc[0, j]) or 1.0
+        n, said = float(acc[0, j]) or 1.0, float(acc[4, j]) or 1.0
         return {"voxels": float(acc[0, j]), "right": float(acc[1, j]) / n, "free": float(acc[2, j]) / n,
-                "p_gt": float(acc[3, j]) / n}
+                "p_gt": float(acc[3, j]) / n, "predicted": float(acc[4, j]), "precision": float(acc[1, j]) / said,
+                "on_free": float(acc[5, j]) / said}
 
     out: dict[str, dict[str, dict]] = {}
     for name, path in ckpts.items():
@@ -308,7 +316,7 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
         ds = OccDataset(index, split, data_config(cfg, stage, False), train=False)
         dist = cfg.grid.build().centers()[..., :2].norm(dim=-1)  # (X, Y, Z) horizontal distance from the ego origin
         bands = [torch.ones_like(dist, dtype=torch.bool)] + [(dist >= lo) & (dist < hi) for lo, hi in bounds]
-        acc = torch.zeros(len(bands), 4, len(ids), dtype=torch.float64)  # [all, ranges...] x (voxels, right, free, summed p)
+        acc = torch.zeros(len(bands), 6, len(ids), dtype=torch.float64)  # [all, ranges...] x reach_counts' rows
         for i in spread(len(ds), max_samples):
             b = collate([ds[i]])
             logits, sem, mask = predict_logits(model, stage, b)[0], b["semantics"][0], b["mask_camera"][0].bool()
@@ -454,10 +462,11 @@ def lift_reach(cfg, index: str, split: str = "train", upsamples=(1, 2, 4), max_s
 
 def reach_table(res: dict) -> str:
     classes = list(next(iter(res.values())))
-    head = "| model | " + " | ".join(f"{c}: right / free / mean p" for c in classes) + " |"
+    head = "| model | " + " | ".join(f"{c}: right / free / mean p / precision (on free)" for c in classes) + " |"
     lines = [head, "| --- |" + " --- |" * len(classes)]
     for name, r in res.items():
         lines.append(f"| {name} | " + " | ".join(f"{100 * r[c]['right']:.0f}% / {100 * r[c]['free']:.0f}% / {r[c]['p_gt']:.2f}"
+                                              f" / {100 * r[c]['precision']:.0f}% ({100 * r[c]['on_free']:.0f}%)"
                                               for c in classes) + " |")
     return "\n".join(lines) + "\n"
 
