@@ -57,15 +57,16 @@ def build_model(cfg: ModelConfig, stage: str, state: dict | None = None, where: 
 
 def load_state(model: torch.nn.Module, state: dict, cfg: ModelConfig, stage: str, where: str,
                state_cfg: ModelConfig | None = None) -> None:
-    """Load ``state`` into ``model`` (built from ``cfg``) key for key and shape for shape, or raise
-    listing the mismatches; a student's weights of the other kind (dense LSS / sparse TPV) are refused
-    first, the kind read from ``state_cfg`` (the config ``state`` was trained with) or, for a plain
-    state dict, from its keys (only the TPV student has ``queries.``)."""
+    """Load ``state`` into ``model`` key for key and shape for shape, or raise listing the mismatches; a
+    student's weights of the other kind (dense LSS / sparse TPV, the model's from its class) are refused
+    first, the weights' kind read from ``state_cfg`` (the config ``state`` was trained with) or, for a
+    plain state dict, from its keys (only the TPV student has ``queries.``)."""
     from radocc.models.layers import state_mismatches
+    from radocc.models.tpv import TPVStudent
 
     own = state_cfg.student.kind if state_cfg is not None else (
         "tpv" if any(k.startswith("queries.") for k in state) else "lss")
-    kinds = [own, cfg.student.kind]
+    kinds = [own, "tpv" if isinstance(model, TPVStudent) else "lss"]
     if stage != "teacher" and kinds[0] != kinds[1]:
         name = {"tpv": "TPV (sparse-track)", "lss": "dense (LSS)"}
         raise ValueError(f"{where} holds a {name[kinds[0]]} student's weights; this {stage} model is a {name[kinds[1]]} "
