@@ -12,13 +12,13 @@ def _student(args: argparse.Namespace):
     from radocc.models import build_student, load_config
     from radocc.models.layers import load_checkpoint_file, read_state_dict
 
-    if args.ckpt and Path(args.ckpt).suffix == ".ckpt":
-        hp = load_checkpoint_file(args.ckpt).get("hyper_parameters", {})
-        if "config" in hp:
+    if args.ckpt and Path(args.ckpt).suffix != ".safetensors":
+        ckpt = load_checkpoint_file(args.ckpt)
+        if "config" in (ckpt.get("hyper_parameters") or {} if isinstance(ckpt, dict) else {}):
             cfg, stage, state = load_checkpoint(args.ckpt)
             if stage == "teacher":
                 raise ValueError(f"{args.ckpt}: a teacher checkpoint; radocc exports the camera-only student "
-                                 f"(a `radocc train --stage student` or `--stage distill` checkpoint)")
+                                 f"(a `radocc train --stage baseline` or `--stage distill` checkpoint)")
             return build_model(cfg, stage, state, where=args.ckpt), cfg
     if not args.config:
         raise ValueError("--config is needed unless --ckpt is a radocc checkpoint (which carries its config)")
