@@ -48,6 +48,9 @@ class _DropTip:
         return not str(record.getMessage()).startswith("💡 Tip")
 
 
+_DROP_TIP = _DropTip()
+
+
 def quiet_lightning() -> None:
     """Keep the command line's output to what the user asked for: the warnings Lightning prints on every
     radocc run that say nothing about it (above), and its cloud-logger tip. Called by the CLI only;
@@ -58,4 +61,4 @@ def quiet_lightning() -> None:
     for message in _NOISE:
         warnings.filterwarnings("ignore", message=message)
     for name in ("lightning.pytorch.utilities.rank_zero", "pytorch_lightning.utilities.rank_zero"):
-        logging.getLogger(name).addFilter(_DropTip())
+        logging.getLogger(name).addFilter(_DROP_TIP)  # one instance: a second call adds nothing

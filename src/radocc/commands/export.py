@@ -8,24 +8,28 @@ from pathlib import Path
 def _student(args: argparse.Namespace):
     """The student to export and its config: from a radocc checkpoint (its own config; ``--config`` is
     not needed), or ``--config``'s student with a plain state dict (``--ckpt``) or random weights."""
-    from radocc.engine.run import build_model, load_checkpoint, load_state
+    from radocc.engine.run import build_model, checkpoint_contents, is_radocc_checkpoint, load_state
     from radocc.models import build_student, load_config
-    from radocc.models.layers import load_checkpoint_file, read_state_dict
+    from radocc.models.layers import load_checkpoint_file, read_state_dict, unwrap_state_dict
 
-    if args.ckpt and Path(args.ckpt).suffix != ".safetensors":
-        ckpt = load_checkpoint_file(args.ckpt)
-        if "config" in (ckpt.get("hyper_parameters") or {} if isinstance(ckpt, dict) else {}):
-            cfg, stage, state = load_checkpoint(args.ckpt)
+    state = None
+    if args.ckpt and Path(args.ckpt).suffix == ".safetensors":
+        state = read_state_dict(args.ckpt, "student")
+    elif args.ckpt:
+        ckpt = load_checkpoint_file(args.ckpt)  # read once, whichever kind it is
+        if is_radocc_checkpoint(ckpt):
+            cfg, stage, weights = checkpoint_contents(ckpt, args.ckpt)
             if stage == "teacher":
                 raise ValueError(f"{args.ckpt}: a teacher checkpoint; radocc exports the camera-only student "
                                  f"(a `radocc train --stage baseline` or `--stage distill` checkpoint)")
-            return build_model(cfg, stage, state, where=args.ckpt), cfg
+            return build_model(cfg, stage, weights, where=args.ckpt), cfg
+        state = unwrap_state_dict(ckpt, args.ckpt, "student")
     if not args.config:
         raise ValueError("--config is needed unless --ckpt is a radocc checkpoint (which carries its config)")
     cfg = load_config(args.config)
     student = build_student(cfg)
-    if args.ckpt:
-        load_state(student, read_state_dict(args.ckpt, "student"), cfg, "student", args.ckpt)
+    if state is not None:
+        load_state(student, state, cfg, "student", args.ckpt)
     return student.eval(), cfg
 
 

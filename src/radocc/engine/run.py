@@ -28,11 +28,20 @@ def load_checkpoint(path: str | Path) -> tuple[ModelConfig, str, dict]:
     """Config, stage and model weights of a radocc checkpoint (loaded with weights_only=True)."""
     from radocc.models.layers import load_checkpoint_file
 
-    path = Path(path)
-    ckpt = load_checkpoint_file(path)
-    hp = ckpt.get("hyper_parameters", {})
-    if "config" not in hp or "stage" not in hp:
+    return checkpoint_contents(load_checkpoint_file(path), path)
+
+
+def is_radocc_checkpoint(ckpt) -> bool:
+    """Whether a loaded checkpoint file is a radocc one (its config and stage inside)."""
+    hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    return isinstance(hp, dict) and "config" in hp and "stage" in hp
+
+
+def checkpoint_contents(ckpt: dict, path: str | Path) -> tuple[ModelConfig, str, dict]:
+    """Config, stage and model weights of a loaded radocc checkpoint file (:func:`load_checkpoint`)."""
+    if not is_radocc_checkpoint(ckpt):
         raise ValueError(f"{path}: not a radocc checkpoint (no config/stage inside)")
+    hp = ckpt["hyper_parameters"]
     cfg = _build(ModelConfig, _tuples_to_lists(hp["config"]), f"{path}:config")
     state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
     return cfg, hp["stage"], state

@@ -11,8 +11,8 @@ from torch import Tensor
 
 def read_state_dict(path: str | Path, what: str) -> dict[str, Tensor]:
     """The tensors of a local weights file: a ``.safetensors`` file (timm's Hugging Face format) or a
-    ``torch.save`` file loaded with ``weights_only=True``, unwrapped from a ``state_dict`` / ``model``
-    entry (mmdet, timm and Lightning checkpoints). Nothing is downloaded."""
+    ``torch.save`` file (:func:`load_checkpoint_file`), unwrapped by :func:`unwrap_state_dict`.
+    Nothing is downloaded."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{what} weights not found: {p} (radocc downloads nothing; pass a local .pth or .safetensors)")
@@ -20,17 +20,18 @@ def read_state_dict(path: str | Path, what: str) -> dict[str, Tensor]:
         from safetensors.torch import load_file
 
         return load_file(str(p))
-    try:
-        state = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise ValueError(f"{p}: refused: not loadable with weights_only=True ({type(err).__name__}); "
-                         f"radocc never unpickles arbitrary objects") from err
+    return unwrap_state_dict(load_checkpoint_file(p), p, what)
+
+
+def unwrap_state_dict(obj, path: str | Path, what: str) -> dict[str, Tensor]:
+    """The state dict inside a loaded weights file: under its ``state_dict`` / ``model`` entry (mmdet, timm
+    and Lightning checkpoints) or the file itself; refused if it is not a dict."""
     for key in ("state_dict", "model"):
-        if isinstance(state, dict) and isinstance(state.get(key), dict):
-            state = state[key]
-    if not isinstance(state, dict):
-        raise ValueError(f"{p}: holds a {type(state).__name__}, not a state dict of {what} weights")
-    return state
+        if isinstance(obj, dict) and isinstance(obj.get(key), dict):
+            obj = obj[key]
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: holds a {type(obj).__name__}, not a state dict of {what} weights")
+    return obj
 
 
 def load_weights(module: nn.Module, path: str | None, what: str, unused: tuple[str, ...] = (), filter_fn=None) -> None:
@@ -44,7 +45,7 @@ def load_weights(module: nn.Module, path: str | None, what: str, unused: tuple[s
     state = read_state_dict(path, what)
     if filter_fn is not None:
         state = filter_fn(state, module)
-    state = {k: v for k, v in state.items() if not k.startswith(unused)} if unused else state
+    state = {k: v for k, v in state.items() if not k.startswith(unused)}  # startswith(()) is False: all kept
     own = {k: v for k, v in module.state_dict().items() if not k.startswith(unused)}
     own_check = {k: v for k, v in own.items() if not (k.endswith("num_batches_tracked") and k not in state)}
     parts = state_mismatches(own_check, state, name=what)
