@@ -85,12 +85,21 @@ def state_mismatches(own: dict, state: dict, name: str = "model", limit: int = 8
 
 class ImageBackbone(nn.Module):
     """Stride-16 and stride-32 features (C4, C5) from a torchvision ResNet or a timm Swin; with
-    ``c3=True`` the stride-8 C3 first. ``forward`` returns the tuple, finest first."""
+    ``c3=True`` the stride-8 C3 first. ``forward`` returns the tuple, finest first.
+
+    ``frozen_stages`` (ResNet only, mmdet's meaning): -1 trains everything; k >= 0 freezes the stem
+    (conv1 + bn1) and ``layer1`` .. ``layerk``: no gradient, batch norms kept in eval mode, so their
+    backward pass is never run."""
 
     def __init__(self, name: str, weights: str | None = None, image_size: tuple[int, int] = (256, 704),
-                 c3: bool = False) -> None:
+                 c3: bool = False, frozen_stages: int = -1) -> None:
         super().__init__()
         self.with_c3 = c3
+        if not -1 <= frozen_stages <= 4:
+            raise ValueError(f"[student] frozen_stages must be in -1..4, got {frozen_stages}")
+        if frozen_stages >= 0 and not name.startswith("resnet"):
+            raise ValueError(f"[student] frozen_stages is implemented for ResNet backbones, not {name!r}")
+        self.frozen: list[nn.Module] = []
         if name.startswith("resnet"):
             import torchvision
 
@@ -101,6 +110,10 @@ class ImageBackbone(nn.Module):
             ch = [m.conv3.out_channels if hasattr(m, "conv3") else m.conv2.out_channels
                   for m in (net.layer2[-1], net.layer3[-1], net.layer4[-1])]
             self.kind, self.out_channels = "resnet", ch if c3 else ch[1:]
+            stages = [nn.ModuleList([net.conv1, net.bn1]), net.layer1, net.layer2, net.layer3, net.layer4]
+            self.frozen = stages[: frozen_stages + 1]
+            for m in self.frozen:
+                m.requires_grad_(False)
         elif name.startswith("swin"):
             import timm
 
@@ -112,6 +125,12 @@ class ImageBackbone(nn.Module):
             self.out_channels = list(net.feature_info.channels())
         else:
             raise ValueError(f"unknown backbone {name!r} (torchvision resnet* or timm swin*)")
+
+    def train(self, mode: bool = True) -> "ImageBackbone":
+        super().train(mode)
+        for m in self.frozen:  # frozen stages keep their batch-norm statistics
+            m.eval()
+        return self
 
     def forward(self, x: Tensor) -> tuple[Tensor, ...]:
         if self.kind == "resnet":
