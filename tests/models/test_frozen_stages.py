@@ -47,6 +47,10 @@ def test_frozen_stages_are_the_students_alone_and_bad_values_are_refused():
     assert all(p.requires_grad for p in student.backbone.stem[5].parameters())
     teacher = FusionTeacher(cfg)
     assert all(p.requires_grad for p in teacher.camera.backbone.parameters())
+    tpv = load_config("tpv_tiny")
+    tpv = build_student(dataclasses.replace(tpv, student=dataclasses.replace(tpv.student, frozen_stages=0)))
+    assert not any(p.requires_grad for p in tpv.backbone.stem[0].parameters())  # the TPV student's backbone too
+    assert all(p.requires_grad for p in tpv.backbone.stem[4].parameters())
     with pytest.raises(ValueError, match="frozen_stages must be in -1..4"):
         ImageBackbone("resnet18", None, (64, 96), frozen_stages=5)
     with pytest.raises(ValueError, match="implemented for ResNet"):

@@ -36,7 +36,7 @@ class StudentConfig:
     frozen_stages: int = -1
     """Image backbone stages left untrained (ResNet, mmdet's ``frozen_stages``): -1 none; k >= 0 the stem
     and ``layer1`` .. ``layerk``, their batch norms in eval mode; their backward pass is skipped, so a
-    step is cheaper. The camera student only (a teacher's camera branch trains everything)."""
+    step is cheaper. Either student kind, LSS or TPV (a teacher's camera branch trains everything)."""
     pretrained: str | None = None
     """A ``radocc pretrain`` checkpoint whose image backbone + FPN neck the student starts from (the
     embedded stand-in for ImageNet/nuImages pretraining); loaded when training starts, after
