@@ -126,6 +126,13 @@ class ImageBackbone(nn.Module):
         else:
             raise ValueError(f"unknown backbone {name!r} (torchvision resnet* or timm swin*)")
 
+    @classmethod
+    def for_student(cls, s, frozen: bool = True) -> "ImageBackbone":
+        """The backbone a ``[student]`` table describes (C3 with the stride-8 neck); ``frozen=False``
+        trains every stage whatever ``frozen_stages`` says (a teacher's camera branch, pretraining)."""
+        return cls(s.backbone, s.backbone_weights, tuple(s.image_size), c3=s.neck_stride == 8,
+                   frozen_stages=s.frozen_stages if frozen else -1)
+
     def train(self, mode: bool = True) -> "ImageBackbone":
         super().train(mode)
         for m in self.frozen:  # frozen stages keep their batch-norm statistics

@@ -26,7 +26,7 @@ class SegmentationNet(nn.Module):
     def __init__(self, cfg: ModelConfig, depth: bool = False) -> None:
         super().__init__()
         s, p = cfg.student, cfg.pretrain
-        self.backbone = ImageBackbone(s.backbone, s.backbone_weights, tuple(s.image_size), c3=s.neck_stride == 8)
+        self.backbone = ImageBackbone.for_student(s, frozen=False)  # pretraining trains every stage
         self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
         self.num_classes, self.depth = s.num_classes, depth
         self.head = nn.Sequential(nn.Conv2d(s.neck_channels, p.head_channels, 3, padding=1, bias=False),

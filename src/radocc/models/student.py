@@ -73,8 +73,7 @@ class CameraStudent(nn.Module):
         if s.neck_stride not in (8, 16):
             raise ValueError(f"[student] neck_stride must be 8 or 16, got {s.neck_stride}")
         self.feature_stride = s.neck_stride
-        self.backbone = ImageBackbone(s.backbone, s.backbone_weights, self.image_size, c3=s.neck_stride == 8,
-                                      frozen_stages=s.frozen_stages)
+        self.backbone = ImageBackbone.for_student(s)
         self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
         depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
         if s.depth_blocks < 0:

@@ -64,8 +64,7 @@ class TPVStudent(nn.Module):
         if t.points % t.pillar_points:
             raise ValueError(f"[tpv] points ({t.points}) must be a multiple of pillar_points ({t.pillar_points})")
         self.image_size = tuple(s.image_size)
-        self.backbone = ImageBackbone(s.backbone, s.backbone_weights, self.image_size, c3=s.neck_stride == 8,
-                                      frozen_stages=s.frozen_stages)
+        self.backbone = ImageBackbone.for_student(s)
         self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
         c = t.channels
         self.input_proj = nn.Conv2d(s.neck_channels, c, 1)
