@@ -2,6 +2,7 @@
 import argparse
 import json
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -246,7 +247,7 @@ def test_study_pretrains_once_for_the_teacher_and_every_student(world, tmp_path,
     from radocc.engine.run import load_checkpoint
 
     cfg = tmp_path / "study.toml"
-    cfg.write_text((VARIANTS.parent / "study.toml").read_text().replace('image_size = [64, 176]', 'image_size = [32, 88]')
+    cfg.write_text(re.sub(r"image_size = \[\d+, \d+\]", "image_size = [32, 88]", (VARIANTS.parent / "study.toml").read_text())
                    .replace("num_rays = 4096", "num_rays = 256") + "\n[pretrain]\nsteps = 2\nbatch_size = 2\nwarmup_iters = 1\n")
     out = tmp_path / "study"
     argv = ["study", "--world", str(world), "--out", str(out), "--config", str(cfg), "--variants", "baseline",
@@ -283,6 +284,38 @@ def test_a_cached_pretraining_of_another_world_is_refused(tmp_path):
     with pytest.raises(ValueError, match="holds a pretraining on the world .*world_a, not on .*world_b"):
         check_pretrain_world(folder, tmp_path / "world_b")
     assert (folder / "world.txt").read_text().strip().endswith("world_a")  # nothing changed
+
+
+def test_a_teacher_of_another_preset_is_set_aside_not_reused(tmp_path):
+    """The shared teacher is cached by its config: one trained for another image size (another preset)
+    is kept beside, under its stamp, and the sitting counts a teacher to train; the current one is kept."""
+    import dataclasses
+
+    import torch
+
+    from radocc.commands.ablate import set_teacher_aside, shared_teacher_config, teacher_is_current
+    from radocc.commands.study import stages_to_run
+    from radocc.models import load_config
+
+    base, out = load_config("study"), tmp_path / "study"
+    tcfg = shared_teacher_config(base, 800, True, out)
+    assert tcfg.train.max_steps == 800 and tcfg.train.seed == 0
+    assert tcfg.teacher.pretrained.startswith(str(out / "pretrain")) and tcfg.teacher.pretrained.endswith("last.ckpt")
+    teacher = out / "teacher" / "last.ckpt"
+    teacher.parent.mkdir(parents=True)
+    torch.save({"hyper_parameters": {"config": dataclasses.asdict(tcfg), "stage": "teacher"}, "global_step": 800}, teacher)
+    assert teacher_is_current(teacher, tcfg)
+    variants, _ = load_variants(VARIANTS)
+    world = tmp_path / "world"
+    assert "teacher" not in [k for k, _ in stages_to_run(base, ["prob_kd"], variants, ["0"], out, world, 800)]
+    other = dataclasses.replace(tcfg, student=dataclasses.replace(tcfg.student, image_size=(32, 88)))
+    assert not teacher_is_current(teacher, other)
+    assert not teacher_is_current(teacher, shared_teacher_config(base, 400, True, out))  # another length
+    assert "teacher" in [k for k, _ in stages_to_run(base, ["prob_kd"], variants, ["0"], out, world, 400)]
+    assert not teacher_is_current(tmp_path / "missing.ckpt", tcfg)
+    aside = set_teacher_aside(teacher)
+    assert not teacher.exists() and (aside / "last.ckpt").exists() and aside.name.startswith("teacher-")
+    assert teacher_is_current(aside / "last.ckpt", tcfg)  # moved whole, nothing lost
 
 
 def test_study_estimates_every_variant_from_a_measured_stage_time():

@@ -242,6 +242,34 @@ def same_config(cached_json: str | None, cfg) -> bool:
     return dataclasses.replace(cached, train=dataclasses.replace(cached.train, workers=cfg.train.workers)) == cfg
 
 
+def shared_teacher_config(base, steps: int, pretrained: bool, out: Path):
+    """The config a sitting trains the shared teacher with: the preset at ``steps`` steps and seed 0, its
+    camera branch from the preset's pretraining (OUT/pretrain/<hash>) when ``pretrained``."""
+    tcfg = dataclasses.replace(base, train=dataclasses.replace(base.train, max_steps=steps, seed=0))
+    if pretrained:
+        _, pre = pretrain_ckpt(base, {"pretrain": True}, out)
+        tcfg = dataclasses.replace(tcfg, teacher=dataclasses.replace(tcfg.teacher, pretrained=str(pre)))
+    return tcfg
+
+
+def teacher_is_current(teacher: Path, tcfg) -> bool:
+    """Whether the teacher checkpoint was trained with ``tcfg`` (:func:`same_config`): a teacher of
+    another preset (another image size, say) must not teach this sitting's students."""
+    state = _ckpt_state(Path(teacher))
+    try:
+        return same_config(json.dumps(state["hyper_parameters"]["config"]), tcfg)
+    except (TypeError, KeyError):
+        return False
+
+
+def set_teacher_aside(teacher: Path) -> Path:
+    """Move a stale shared teacher's folder to ``<folder>-<its stamp>`` (nothing is deleted); its path."""
+    folder = Path(teacher).parent
+    aside = folder.with_name(f"{folder.name}-{teacher_stamp(teacher).replace(':', '-')}")
+    folder.rename(aside)
+    return aside
+
+
 def teacher_stamp(teacher: Path) -> str:
     """Identity of a teacher checkpoint for the cache: size and modification time."""
     st = Path(teacher).stat()
@@ -446,11 +474,15 @@ def run(args: argparse.Namespace) -> int:
     steps = args.steps or base.train.max_steps
     teacher = Path(args.teacher) if args.teacher else out / "teacher" / "last.ckpt"
     started = time.perf_counter()
+    tcfg = shared_teacher_config(base, steps, pretrained, out)
+    if any(distils(n, variants) for n in names) and not args.teacher and _done(teacher, 1) \
+            and not teacher_is_current(teacher, tcfg):
+        aside = set_teacher_aside(teacher)
+        print(f"the shared teacher in {teacher.parent} was trained for another config than this sitting's "
+              f"(e.g. another preset); kept in {aside}, training a new one", flush=True)
     if any(distils(n, variants) for n in names) and not _done(teacher, 1):
-        tcfg = dataclasses.replace(base, train=dataclasses.replace(base.train, max_steps=steps, seed=0))
         if pretrained:
-            pre = ensure_pretrain(base, {"pretrain": True}, world, out, progress=not args.quiet)
-            tcfg = dataclasses.replace(tcfg, teacher=dataclasses.replace(tcfg.teacher, pretrained=str(pre)))
+            ensure_pretrain(base, {"pretrain": True}, world, out, progress=not args.quiet)
         print(f"training the shared teacher ({steps} steps) -> {teacher}", flush=True)
         t0 = time.perf_counter()
         teacher = train(tcfg, str(index), "teacher", teacher.parent, progress=not args.quiet)

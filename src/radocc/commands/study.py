@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     variants, groups = ablate.load_variants(args.variants_file)
     names = ablate.variant_names(args.variants, variants, groups)
     seeds = args.seeds.split(",")
-    todo = stages_to_run(load_config(args.config), names, variants, seeds, out, world)
+    todo = stages_to_run(load_config(args.config), names, variants, seeds, out, world, args.steps)
     est = sum(STAGE_MINUTES[k] * n for k, n in todo)
     print(f"radocc study: {len(names)} variant(s) x {len(seeds)} seed(s) in {out}; about {est:.0f} min on a 2-core CPU "
           f"for what is not cached ({', '.join(k for k, _ in todo) or 'nothing'})", flush=True)
@@ -50,11 +50,13 @@ def run(args: argparse.Namespace) -> int:
     return rc
 
 
-def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out: Path, world: Path) -> list[tuple[str, float]]:
+def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out: Path, world: Path,
+                  steps: int | None = None) -> list[tuple[str, float]]:
     """The stages a sitting will run that are not cached, each as (STAGE_MINUTES key, multiple): the
     world; each distinct pretraining the sitting's students (every one pretrained, a variant's own
     ``pretrain`` table giving its own) and the teacher (the preset's) use; the teacher when a variant
-    distils; each run, a variant with its own ``max_steps`` in proportion to the preset's."""
+    distils and OUT/teacher holds none trained for this preset at ``steps`` (default the preset's); each
+    run, a variant with its own ``max_steps`` in proportion to the preset's."""
     from radocc.commands import ablate
     from radocc.data.synth import VERSION
 
@@ -62,7 +64,9 @@ def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out:
     if not (world / VERSION / "scene.json").exists():
         todo.append(("world", 1))
     runs = [(n, s) for n in names for s in seeds if not (out / "runs" / f"{n}-s{s}" / "last.ckpt").exists()]
-    needs_teacher = any(ablate.distils(n, variants) for n in names) and not (out / "teacher" / "last.ckpt").exists()
+    teacher = out / "teacher" / "last.ckpt"
+    needs_teacher = any(ablate.distils(n, variants) for n in names) and not (
+        teacher.exists() and ablate.teacher_is_current(teacher, ablate.shared_teacher_config(base, steps or base.train.max_steps, True, out)))
     pre = ablate.pretrained_variants(variants)
     users = [pre[n] for n, _ in runs]
     pretrainings = {ablate.pretrain_ckpt(base, v, out)[1] for v in users + ([{"pretrain": True}] if needs_teacher else [])}
