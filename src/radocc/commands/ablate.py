@@ -242,6 +242,16 @@ def same_config(cached_json: str | None, cfg) -> bool:
     return dataclasses.replace(cached, train=dataclasses.replace(cached.train, workers=cfg.train.workers)) == cfg
 
 
+def is_cached_run(base, name: str, variant: dict, seed: int, steps: int, world: Path, out: Path) -> bool:
+    """Whether OUT/runs/<name>-s<seed> holds a run of the variant's resolved config (:func:`same_config`;
+    a run of another preset or length is not)."""
+    mp = out / "runs" / f"{name}-s{seed}" / "run.json"
+    if not mp.exists():
+        return False
+    return same_config(json.loads(mp.read_text()).get("config"),
+                       variant_config(base, resolve(variant, seed, out, base), seed, steps, world))
+
+
 def shared_teacher_config(base, steps: int, pretrained: bool, out: Path):
     """The config a sitting trains the shared teacher with: the preset at ``steps`` steps and seed 0, its
     camera branch from the preset's pretraining (OUT/pretrain/<hash>) when ``pretrained``."""
@@ -480,21 +490,19 @@ def run(args: argparse.Namespace) -> int:
         aside = set_teacher_aside(teacher)
         print(f"the shared teacher in {teacher.parent} was trained for another config than this sitting's "
               f"(e.g. another preset); kept in {aside}, training a new one", flush=True)
-    if any(distils(n, variants) for n in names) and not _done(teacher, 1):
+    if any(distils(n, variants) for n in names) and not _done(teacher, 1 if args.teacher else steps):
         if pretrained:
             ensure_pretrain(base, {"pretrain": True}, world, out, progress=not args.quiet)
-        print(f"training the shared teacher ({steps} steps) -> {teacher}", flush=True)
+        resume = not args.teacher and teacher.exists()  # an interrupted teacher of this config goes on
+        print(f"{'resuming' if resume else 'training'} the shared teacher ({steps} steps) -> {teacher}", flush=True)
         t0 = time.perf_counter()
-        teacher = train(tcfg, str(index), "teacher", teacher.parent, progress=not args.quiet)
+        teacher = train(tcfg, str(index), "teacher", teacher.parent, resume=resume, progress=not args.quiet)
         print(f"  teacher trained in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
     torch.set_num_threads(args.threads)
     plan = [(n, s) for n in names for s in seeds]
     for k, (name, seed) in enumerate(plan):
-        if args.cached_only:
-            mp = out / "runs" / f"{name}-s{seed}" / "run.json"
-            if not mp.exists() or not same_config(json.loads(mp.read_text()).get("config"),
-                                                  variant_config(base, resolve(variants[name], seed, out, base), seed, steps, world)):
-                continue
+        if args.cached_only and not is_cached_run(base, name, variants[name], seed, steps, world, out):
+            continue
         meta = ensure_run(base, name, variants[name], seed, steps, world, out, teacher, f"[{k + 1}/{len(plan)}] ",
                           progress=not args.quiet, variants=variants)
         r = ensure_eval(meta, out / "runs" / f"{name}-s{seed}", eval_index, args.split)

@@ -56,18 +56,20 @@ def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out:
     world; each distinct pretraining the sitting's students (every one pretrained, a variant's own
     ``pretrain`` table giving its own) and the teacher (the preset's) use; the teacher when a variant
     distils and OUT/teacher holds none trained for this preset at ``steps`` (default the preset's); each
-    run, a variant with its own ``max_steps`` in proportion to the preset's."""
+    run not cached with its resolved config, a variant with its own ``max_steps`` in proportion to the
+    preset's."""
     from radocc.commands import ablate
     from radocc.data.synth import VERSION
 
     todo: list[tuple[str, float]] = []
     if not (world / VERSION / "scene.json").exists():
         todo.append(("world", 1))
-    runs = [(n, s) for n in names for s in seeds if not (out / "runs" / f"{n}-s{s}" / "last.ckpt").exists()]
+    t_steps = steps or base.train.max_steps
+    pre = ablate.pretrained_variants(variants)
+    runs = [(n, s) for n in names for s in seeds if not ablate.is_cached_run(base, n, pre[n], int(s), t_steps, world, out)]
     teacher = out / "teacher" / "last.ckpt"
     needs_teacher = any(ablate.distils(n, variants) for n in names) and not (
-        teacher.exists() and ablate.teacher_is_current(teacher, ablate.shared_teacher_config(base, steps or base.train.max_steps, True, out)))
-    pre = ablate.pretrained_variants(variants)
+        ablate._done(teacher, t_steps) and ablate.teacher_is_current(teacher, ablate.shared_teacher_config(base, t_steps, True, out)))
     users = [pre[n] for n, _ in runs]
     pretrainings = {ablate.pretrain_ckpt(base, v, out)[1] for v in users + ([{"pretrain": True}] if needs_teacher else [])}
     todo += [("pretrain", 1) for ckpt in sorted(pretrainings) if not ckpt.exists()]
