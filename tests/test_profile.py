@@ -1,12 +1,13 @@
 """`radocc profile`: presets side by side in one run, top operators, JSON."""
 import json
+import re
 from pathlib import Path
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def _small(tmp_path, name):
-    text = (CONFIGS / f"{name}.toml").read_text().replace("image_size = [64, 176]", "image_size = [32, 88]")
+    text = re.sub(r"image_size = \[\d+, \d+\]", "image_size = [32, 88]", (CONFIGS / f"{name}.toml").read_text())
     text = text.replace("lower = [-20.0, -20.0, -1.0]", "lower = [-8.0, -8.0, -1.0]").replace(
         "upper = [20.0, 20.0, 5.4]", "upper = [8.0, 8.0, 2.2]")
     p = tmp_path / f"{name}.toml"

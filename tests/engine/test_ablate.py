@@ -288,12 +288,13 @@ def test_a_cached_pretraining_of_another_world_is_refused(tmp_path):
 
 def test_a_teacher_of_another_preset_is_set_aside_not_reused(tmp_path):
     """The shared teacher is cached by its config: one trained for another image size (another preset)
-    is kept beside, under its stamp, and the sitting counts a teacher to train; the current one is kept."""
+    is kept beside, under its stamp, and the sitting counts a teacher to train; the current one is kept;
+    an interrupted one of the current config is not done (the sitting resumes it)."""
     import dataclasses
 
     import torch
 
-    from radocc.commands.ablate import set_teacher_aside, shared_teacher_config, teacher_is_current
+    from radocc.commands.ablate import _done, set_teacher_aside, shared_teacher_config, teacher_is_current
     from radocc.commands.study import stages_to_run
     from radocc.models import load_config
 
@@ -313,6 +314,9 @@ def test_a_teacher_of_another_preset_is_set_aside_not_reused(tmp_path):
     assert not teacher_is_current(teacher, shared_teacher_config(base, 400, True, out))  # another length
     assert "teacher" in [k for k, _ in stages_to_run(base, ["prob_kd"], variants, ["0"], out, world, 400)]
     assert not teacher_is_current(tmp_path / "missing.ckpt", tcfg)
+    torch.save({"hyper_parameters": {"config": dataclasses.asdict(tcfg), "stage": "teacher"}, "global_step": 300},
+               tmp_path / "partial.ckpt")  # an interrupted teacher: its config, 300 of 800 steps
+    assert teacher_is_current(tmp_path / "partial.ckpt", tcfg) and not _done(tmp_path / "partial.ckpt", 800)
     aside = set_teacher_aside(teacher)
     assert not teacher.exists() and (aside / "last.ckpt").exists() and aside.name.startswith("teacher-")
     assert teacher_is_current(aside / "last.ckpt", tcfg)  # moved whole, nothing lost
@@ -329,7 +333,7 @@ def test_study_estimates_every_variant_from_a_measured_stage_time():
 
 def test_study_estimate_counts_each_pretraining_and_a_variants_own_length(tmp_path):
     """A variant with its own [pretrain] table needs its own pretraining even where the preset's is
-    cached; a variant of twice the preset's steps counts twice a run; the teacher (and its
+    cached; a variant of its own length counts in proportion to the preset's; the teacher (and its
     pretraining) only where a variant distils."""
     from radocc.commands.ablate import pretrain_ckpt
     from radocc.commands.study import stages_to_run
@@ -342,8 +346,12 @@ def test_study_estimate_counts_each_pretraining_and_a_variants_own_length(tmp_pa
     preset_ckpt.parent.mkdir(parents=True)
     preset_ckpt.write_bytes(b"")  # the preset's pretraining cached
     assert stages_to_run(base, ["baseline"], variants, ["0"], out, world) == [("world", 1), ("baseline", 1.0)]
-    assert stages_to_run(base, ["baseline_ptdepth", "baseline_steps1600"], variants, ["0"], out, world) == [
-        ("world", 1), ("pretrain", 1), ("baseline", 1.0), ("baseline", 2.0)]
+    per = base.train.max_steps
+    # baseline_ptdepth: its own [pretrain] table; baseline_img96: the preset's pretraining (cached), 800 steps;
+    # baseline_steps1600: the former preset's 64 x 176 images, so a pretraining of its own, 1600 steps
+    assert stages_to_run(base, ["baseline_ptdepth", "baseline_img96", "baseline_steps1600"], variants, ["0"], out, world) == [
+        ("world", 1), ("pretrain", 1), ("pretrain", 1), ("baseline", 800 / per), ("baseline", 800 / per),
+        ("baseline", 1600 / per)]
     preset_ckpt.unlink()
     assert stages_to_run(base, ["prob_kd"], variants, ["0", "1"], out, world) == [
         ("world", 1), ("pretrain", 1), ("teacher", 1), ("distill", 1.0), ("distill", 1.0)]
