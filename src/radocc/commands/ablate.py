@@ -262,14 +262,25 @@ def shared_teacher_config(base, steps: int, pretrained: bool, out: Path):
     return tcfg
 
 
-def teacher_is_current(teacher: Path, tcfg) -> bool:
-    """Whether the teacher checkpoint was trained with ``tcfg`` (:func:`same_config`): a teacher of
-    another preset (another image size, say) must not teach this sitting's students."""
+def teacher_status(teacher: Path, tcfg, steps: int) -> str:
+    """The shared teacher checkpoint against ``tcfg``, read once: "missing" (absent or unreadable),
+    "stale" (trained with another config, :func:`same_config`: another preset must not teach this
+    sitting's students), "partial" (this config, fewer than ``steps`` steps: resume it) or "done"."""
     state = _ckpt_state(Path(teacher))
+    if state is None:
+        return "missing"
     try:
-        return same_config(json.dumps(state["hyper_parameters"]["config"]), tcfg)
+        current = same_config(json.dumps(state["hyper_parameters"]["config"]), tcfg)
     except (TypeError, KeyError):
-        return False
+        current = False
+    if not current:
+        return "stale"
+    return "done" if int(state.get("global_step", -1)) >= steps else "partial"
+
+
+def teacher_is_current(teacher: Path, tcfg) -> bool:
+    """Whether the teacher checkpoint was trained with ``tcfg`` (finished or not)."""
+    return teacher_status(teacher, tcfg, 0) in ("partial", "done")
 
 
 def set_teacher_aside(teacher: Path) -> Path:
@@ -485,15 +496,16 @@ def run(args: argparse.Namespace) -> int:
     teacher = Path(args.teacher) if args.teacher else out / "teacher" / "last.ckpt"
     started = time.perf_counter()
     tcfg = shared_teacher_config(base, steps, pretrained, out)
-    if any(distils(n, variants) for n in names) and not args.teacher and _done(teacher, 1) \
-            and not teacher_is_current(teacher, tcfg):
+    distilling = any(distils(n, variants) for n in names)
+    status = teacher_status(teacher, tcfg, steps) if distilling and not args.teacher else None
+    if status == "stale":
         aside = set_teacher_aside(teacher)
         print(f"the shared teacher in {teacher.parent} was trained for another config than this sitting's "
               f"(e.g. another preset); kept in {aside}, training a new one", flush=True)
-    if any(distils(n, variants) for n in names) and not _done(teacher, 1 if args.teacher else steps):
+    if distilling and (status in ("stale", "partial", "missing") if status else not _done(teacher, 1)):
         if pretrained:
             ensure_pretrain(base, {"pretrain": True}, world, out, progress=not args.quiet)
-        resume = not args.teacher and teacher.exists()  # an interrupted teacher of this config goes on
+        resume = status == "partial"  # an interrupted teacher of this config goes on
         print(f"{'resuming' if resume else 'training'} the shared teacher ({steps} steps) -> {teacher}", flush=True)
         t0 = time.perf_counter()
         teacher = train(tcfg, str(index), "teacher", teacher.parent, resume=resume, progress=not args.quiet)

@@ -68,8 +68,8 @@ def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out:
     pre = ablate.pretrained_variants(variants)
     runs = [(n, s) for n in names for s in seeds if not ablate.is_cached_run(base, n, pre[n], int(s), t_steps, world, out)]
     teacher = out / "teacher" / "last.ckpt"
-    needs_teacher = any(ablate.distils(n, variants) for n in names) and not (
-        ablate._done(teacher, t_steps) and ablate.teacher_is_current(teacher, ablate.shared_teacher_config(base, t_steps, True, out)))
+    needs_teacher = any(ablate.distils(n, variants) for n in names) and ablate.teacher_status(
+        teacher, ablate.shared_teacher_config(base, t_steps, True, out), t_steps) != "done"
     users = [pre[n] for n, _ in runs]
     pretrainings = {ablate.pretrain_ckpt(base, v, out)[1] for v in users + ([{"pretrain": True}] if needs_teacher else [])}
     todo += [("pretrain", 1) for ckpt in sorted(pretrainings) if not ckpt.exists()]
