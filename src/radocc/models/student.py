@@ -62,10 +62,11 @@ class CameraStudent(nn.Module):
     """Camera-only occupancy model. ``forward`` takes images and camera geometry only (no LiDAR).
 
     Returns a dict: ``logits`` (B, C+1, X, Y, Z), ``features`` (B, F, X, Y, Z) (the volume used by
-    feature KD), ``depth`` (B, N, D, h, w).
+    feature KD), ``depth`` (B, N, D, h, w). ``frozen=False`` trains every backbone stage whatever
+    ``[student] frozen_stages`` says (the teacher's camera branch).
     """
 
-    def __init__(self, cfg: ModelConfig) -> None:
+    def __init__(self, cfg: ModelConfig, frozen: bool = True) -> None:
         super().__init__()
         s = cfg.student
         self.cfg, self.grid = cfg, cfg.grid.build()
@@ -73,7 +74,7 @@ class CameraStudent(nn.Module):
         if s.neck_stride not in (8, 16):
             raise ValueError(f"[student] neck_stride must be 8 or 16, got {s.neck_stride}")
         self.feature_stride = s.neck_stride
-        self.backbone = ImageBackbone.for_student(s)
+        self.backbone = ImageBackbone.for_student(s, frozen=frozen)
         self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
         depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
         if s.depth_blocks < 0:

@@ -3,8 +3,6 @@ voxel grid, a SECOND-style 3D encoder with a SECOND-FPN (two scales, upsampled a
 concatenation with the camera volume and a fully convolutional fusion, the same decoder."""
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 import torch.nn as nn
 from torch import Tensor
@@ -70,7 +68,7 @@ class FusionTeacher(nn.Module):
         cin = self.lidar.out_channels
         if t.use_camera:
             # the camera branch trains every stage: [student] frozen_stages is the student's alone
-            self.camera = CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(s, frozen_stages=-1)))
+            self.camera = CameraStudent(cfg, frozen=False)
             self.camera.decoder = nn.Identity()  # only its volume features are used
             cin += self.camera.feature_channels
         self.fusion = nn.Sequential(conv3d_block(cin, t.fusion_channels), conv3d_block(t.fusion_channels, t.fusion_channels))
