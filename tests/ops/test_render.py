@@ -404,3 +404,29 @@ def test_fixed_sampler_is_the_authors_n_samples_at_z_depth_steps():
     assert torch.equal(kept.t_points, s.t_points[inside]) and torch.equal(kept.index, s.index[inside])
     again = render_samples(density, None, kept)
     assert torch.equal(again.weights, out.weights[inside]) and torch.equal(again.escaped, out.escaped)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fixed_sampler_without_the_outside_samples_is_the_full_sampler_filtered(dtype):
+    """keep_outside=False generates only each ray's window of k around its chord through the box; the
+    samples it keeps must be exactly the full N-sample layout's inside ones: rays from inside and from
+    outside the box, rays that miss it, rays along an axis, grazing a face, leaving before sample N."""
+    from radocc.ops import sample_fixed
+
+    grid = VoxelGrid((-2.0, -2.0, -1.0), (2.0, 2.0, 1.0), (0.4, 0.4, 0.4))
+    g = torch.Generator().manual_seed(3)
+    o = torch.cat([torch.rand(300, 3, generator=g) * 3 - 1.5, torch.rand(300, 3, generator=g) * 16 - 8,
+                   torch.tensor([[-5.0, 0.0, 0.0], [-5.0, 0.0, 1.0], [-5.0, 3.0, 0.0], [0.0, 0.0, 0.0]])]).to(dtype)
+    d = torch.cat([torch.randn(600, 3, generator=g),
+                   torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])]).to(dtype)
+    d[::7, 2] = 0.0  # horizontal rays: a zero direction component
+    zeros = torch.zeros(len(o), dtype=torch.long)
+    rays = Rays(o, F.normalize(d, dim=-1), zeros, zeros)
+    scale = (1 + torch.rand(len(o), generator=g)).to(dtype)
+    full = sample_fixed(rays, grid, 0.17, 60, scale)
+    inside = full.coef.abs().sum(1) > 0
+    kept = sample_fixed(rays, grid, 0.17, 60, scale, keep_outside=False)
+    assert 0 < inside.sum() < len(inside) and kept.num_samples == int(inside.sum())
+    assert torch.equal(kept.ray_indices, full.ray_indices[inside]) and torch.equal(kept.t_points, full.t_points[inside])
+    assert torch.equal(kept.index, full.index[inside]) and torch.equal(kept.coef, full.coef[inside])
+    assert torch.equal(kept.ray_counts, torch.bincount(full.ray_indices[inside], minlength=len(o)))

@@ -228,9 +228,19 @@ def sample_fixed(
     scale = torch.ones(r, device=dev, dtype=dt) if depth_scale is None else depth_scale.to(dt)
     if scale.shape != (r,):
         raise ValueError(f"depth_scale must be (R,) = ({r},), got {tuple(scale.shape)}")
-    k = torch.arange(num_samples, device=dev, dtype=dt)
-    t = (k[None, :] * step_size * scale[:, None]).reshape(-1)  # (R * N,)
-    ray_indices = torch.arange(r, device=dev).repeat_interleave(num_samples)
+    if keep_outside:
+        k = torch.arange(num_samples, device=dev, dtype=dt)[None, :].expand(r, -1).reshape(-1)
+        ray_indices = torch.arange(r, device=dev).repeat_interleave(num_samples)
+    else:
+        # only the k whose sample can lie in the box: the box's chord [t_near, t_far] in sample units, one
+        # sample of margin on each side for rounding; the exact test below decides, as on all N
+        t_near, t_far, _ = ray_aabb_intersect(rays.origins, rays.directions, grid)
+        unit = step_size * scale
+        k_lo = (torch.floor(t_near / unit) - 1).clamp(0, num_samples)
+        k_hi = (torch.ceil(t_far / unit) + 1).clamp(-1, num_samples - 1)
+        ray_indices, _, pos = _pack((k_hi - k_lo + 1).clamp(min=0).long())
+        k = torch.index_select(k_lo, 0, ray_indices) + pos.to(dt)
+    t = k * step_size * torch.index_select(scale, 0, ray_indices)
     points = torch.index_select(rays.origins, 0, ray_indices) + t[:, None] * torch.index_select(rays.directions, 0, ray_indices)
     lo, hi = grid.lower_tensor(dev, dt), grid.upper_tensor(dev, dt)
     inside = ((points >= lo) & (points <= hi)).all(dim=1)
