@@ -153,7 +153,7 @@ def recipe_rows(args, student, opt) -> dict:
     from radocc.engine.run import data_config
     from radocc.models import FusionTeacher, load_config
     from radocc.models.config import apply_recipe
-    from radocc.ops import authors_num_samples
+    from radocc.ops import authors_num_samples, authors_step, ray_depth_scale, sample_fixed
 
     cfg = apply_recipe(load_config(str(Path(__file__).resolve().parents[1] / "configs" / "tiny.toml")), args.recipe)
     batch = collate([OccDataset(args.index, "train", data_config(cfg, "distill", segments=cfg.train.lambda_sad > 0),
@@ -200,11 +200,23 @@ def recipe_rows(args, student, opt) -> dict:
     distill_only()
     n_bins = authors_num_samples(rd.grid, rd.fixed_stepsize) if rd.sampler == "fixed" else None
     kept = rd.last.student.samples.num_samples
+    t_samp = t_samp_all = None
+    if n_bins:  # the sampler alone on these rays: each ray's window of k, against all N generated and then filtered
+        step, zs = authors_step(rd.grid, rd.fixed_stepsize), ray_depth_scale(rd.last.rays, batch["cam2ego"], batch.get("bda"))
+
+        def all_then_filter():
+            s = sample_fixed(rd.last.rays, rd.grid, step, n_bins, zs)
+            return s.select(s.coef.abs().sum(1) > 0)
+
+        assert torch.equal(all_then_filter().index, sample_fixed(rd.last.rays, rd.grid, step, n_bins, zs, False).index)
+        t_samp = timed(lambda: sample_fixed(rd.last.rays, rd.grid, step, n_bins, zs, keep_outside=False), args.repeats)
+        t_samp_all = timed(all_then_filter, args.repeats)
     row = {"recipe": args.recipe, "lidar_rays": rays, "samples_per_ray": n_bins, "samples_rendered": kept,
            "distill_call_all_samples_seconds": t_call_all, "drop_outside_speedup": t_call_all / t_call,
            "student_step_seconds": t_student, "distill_call_seconds": t_call,
            "teacher_forward_seconds": t_teacher, "full_step_seconds": t_full,
-           "call_ratio_to_student_step": t_call / t_student, "full_step_ratio": t_full / t_student}
+           "call_ratio_to_student_step": t_call / t_student, "full_step_ratio": t_full / t_student,
+           "sampler_window_seconds": t_samp, "sampler_all_then_filter_seconds": t_samp_all}
     print(f"\n{args.recipe} on a real sample: {rays} LiDAR-pixel rays; student step {t_student:.3f} s, "
           f"distillation call {t_call:.3f} s ({t_call / t_student:.1%}), teacher forward {t_teacher:.3f} s, "
           f"full distillation step {t_full:.3f} s = {t_full / t_student:.2f}x the student step")
@@ -212,6 +224,8 @@ def recipe_rows(args, student, opt) -> dict:
         print(f"fixed sampler: {n_bins} samples a ray, {kept / (rays * n_bins):.1%} of them inside the box and rendered; "
               f"rendering all of them (the reference path) the call takes {t_call_all:.3f} s, "
               f"{t_call_all / t_call:.2f}x the call without the outside ones")
+        print(f"the fixed sampler alone: {t_samp:.3f} s generating each ray's window of k around the box, "
+              f"{t_samp_all:.3f} s generating all N and filtering ({t_samp_all / t_samp:.2f}x)")
     return row
 
 
