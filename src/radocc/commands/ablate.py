@@ -502,7 +502,7 @@ def run(args: argparse.Namespace) -> int:
         aside = set_teacher_aside(teacher)
         print(f"the shared teacher in {teacher.parent} was trained for another config than this sitting's "
               f"(e.g. another preset); kept in {aside}, training a new one", flush=True)
-    if distilling and (status in ("stale", "partial", "missing") if status else not _done(teacher, 1)):
+    if distilling and (status != "done" if status else not _done(teacher, 1)):
         if pretrained:
             ensure_pretrain(base, {"pretrain": True}, world, out, progress=not args.quiet)
         resume = status == "partial"  # an interrupted teacher of this config goes on
