@@ -294,7 +294,7 @@ def test_a_teacher_of_another_preset_is_set_aside_not_reused(tmp_path):
 
     import torch
 
-    from radocc.commands.ablate import _done, set_teacher_aside, shared_teacher_config, teacher_is_current
+    from radocc.commands.ablate import set_teacher_aside, shared_teacher_config, teacher_status
     from radocc.commands.study import stages_to_run
     from radocc.models import load_config
 
@@ -305,21 +305,21 @@ def test_a_teacher_of_another_preset_is_set_aside_not_reused(tmp_path):
     teacher = out / "teacher" / "last.ckpt"
     teacher.parent.mkdir(parents=True)
     torch.save({"hyper_parameters": {"config": dataclasses.asdict(tcfg), "stage": "teacher"}, "global_step": 800}, teacher)
-    assert teacher_is_current(teacher, tcfg)
+    assert teacher_status(teacher, tcfg, 800) == "done"
     variants, _ = load_variants(VARIANTS)
     world = tmp_path / "world"
     assert "teacher" not in [k for k, _ in stages_to_run(base, ["prob_kd"], variants, ["0"], out, world, 800)]
     other = dataclasses.replace(tcfg, student=dataclasses.replace(tcfg.student, image_size=(32, 88)))
-    assert not teacher_is_current(teacher, other)
-    assert not teacher_is_current(teacher, shared_teacher_config(base, 400, True, out))  # another length
+    assert teacher_status(teacher, other, 800) == "stale"
+    assert teacher_status(teacher, shared_teacher_config(base, 400, True, out), 400) == "stale"  # another length
     assert "teacher" in [k for k, _ in stages_to_run(base, ["prob_kd"], variants, ["0"], out, world, 400)]
-    assert not teacher_is_current(tmp_path / "missing.ckpt", tcfg)
+    assert teacher_status(tmp_path / "missing.ckpt", tcfg, 800) == "missing"
     torch.save({"hyper_parameters": {"config": dataclasses.asdict(tcfg), "stage": "teacher"}, "global_step": 300},
                tmp_path / "partial.ckpt")  # an interrupted teacher: its config, 300 of 800 steps
-    assert teacher_is_current(tmp_path / "partial.ckpt", tcfg) and not _done(tmp_path / "partial.ckpt", 800)
+    assert teacher_status(tmp_path / "partial.ckpt", tcfg, 800) == "partial"
     aside = set_teacher_aside(teacher)
     assert not teacher.exists() and (aside / "last.ckpt").exists() and aside.name.startswith("teacher-")
-    assert teacher_is_current(aside / "last.ckpt", tcfg)  # moved whole, nothing lost
+    assert teacher_status(aside / "last.ckpt", tcfg, 800) == "done"  # moved whole, nothing lost
 
 
 def test_study_estimates_every_variant_from_a_measured_stage_time():

@@ -278,11 +278,6 @@ def teacher_status(teacher: Path, tcfg, steps: int) -> str:
     return "done" if int(state.get("global_step", -1)) >= steps else "partial"
 
 
-def teacher_is_current(teacher: Path, tcfg) -> bool:
-    """Whether the teacher checkpoint was trained with ``tcfg`` (finished or not)."""
-    return teacher_status(teacher, tcfg, 0) in ("partial", "done")
-
-
 def set_teacher_aside(teacher: Path) -> Path:
     """Move a stale shared teacher's folder to ``<folder>-<its stamp>`` (nothing is deleted); its path."""
     folder = Path(teacher).parent
