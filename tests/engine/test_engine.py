@@ -100,6 +100,13 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
     assert p2["loss_rdc"]["push_driveable_surface"] == pytest.approx(p1["loss_rdc"]["push_driveable_surface"], rel=1e-6)
     with pytest.raises(ValueError, match="through"):
         loss_balance(str(d_ckpt), str(t_ckpt), index, max_samples=1, through="weights")
+    # the occupancy-logit KD (the authors' Swin-B recipe's third term) is measured too, linear in its weight
+    k1 = loss_balance(str(d_ckpt), str(t_ckpt), index, {"lambda_prob_kd": 10.0, "prob_kd_axis": "x"}, max_samples=1)
+    k2 = loss_balance(str(d_ckpt), str(t_ckpt), index, {"lambda_prob_kd": 20.0, "prob_kd_axis": "x"}, max_samples=1)
+    assert set(k1) == {"loss_occ", "loss_rdc", "loss_sad", "loss_kl", "loss_prob_kd"}
+    assert k2["loss_prob_kd"]["grad_ratio"] == pytest.approx(2 * k1["loss_prob_kd"]["grad_ratio"], rel=1e-6)
+    assert k2["loss_prob_kd"]["loss"] == pytest.approx(2 * k1["loss_prob_kd"]["loss"], rel=1e-6)
+    assert k1["loss_kl"]["grad_ratio"] == pytest.approx(one["loss_kl"]["grad_ratio"], rel=1e-6)
     # --set ray_balance=1, typed by the CLI's parser, reweights RDC and the KL ray by ray and leaves SAD
     from radocc.commands.diagnose import _train_overrides
 

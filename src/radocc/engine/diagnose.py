@@ -137,10 +137,10 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
 
     The student checkpoint gives the model and (with ``train_overrides`` applied, e.g.
     ``{"kl_reduction": "bin", "lambda_rdc": 1.0}``) the distillation settings; every term is taken
-    with its weight. Per term: ``loss`` (weighted value), ``grad_ratio`` = |dL/dz| / |dL_occ/dz| over
-    the whole logit volume z, and ``cos_classes`` = cosine between its gradient and the CE's on the
-    non-free class logits (how much it pushes the classes the way the labels do). Averaged over the
-    samples. The ratio, not the loss value, says which term drives training: gradient clipping
+    with its weight, the occupancy-logit KD (``lambda_prob_kd``) included. Per term: ``loss``
+    (weighted value), ``grad_ratio`` = |dL/dz| / |dL_occ/dz| over the whole logit volume z, and
+    ``cos_classes`` = cosine between its gradient and the CE's on the non-free class logits (how
+    much it pushes the classes the way the labels do). Averaged over the samples. The ratio, not the loss value, says which term drives training: gradient clipping
     scales all terms together, so a term with ratio 100 leaves the CE ~1% of every update.
 
     With ``classes`` (Occ3D names), also ``push_<class>``: the term's gain in log p(label) on that
@@ -159,6 +159,7 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     import torch.nn.functional as F
 
     from radocc.data.dataset import OccDataset, collate
+    from radocc.distill import prob_kd_loss
     from radocc.engine.module import (camera_inputs, occupancy_loss, predict_logits, rendered_distillation, rendered_losses,
                                       select_mask)
     from radocc.engine.run import build_model, data_config, load_checkpoint
@@ -199,6 +200,9 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
 
         terms = {"loss_occ": occupancy_loss(z, batch["semantics"], select_mask(batch, t.loss_mask), None)}
         terms.update(rendered_losses(rd, dcfg, batch, tz, z, torch.Generator().manual_seed(seed * 1_000_003 + j)))
+        if t.lambda_prob_kd > 0:  # the occupancy-logit KD, as the training step takes it (the Swin-B recipe's third term)
+            terms["loss_prob_kd"] = t.lambda_prob_kd * prob_kd_loss(
+                tz, z, t.prob_kd_temperature, axis=t.prob_kd_axis, reduction=t.prob_kd_reduction)
         grads = {k: grad_of(v) for k, v in terms.items()}
         g_ce = grads["loss_occ"]
         if ids:
