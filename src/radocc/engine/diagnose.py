@@ -140,8 +140,9 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     with its weight, the occupancy-logit KD (``lambda_prob_kd``) included. Per term: ``loss``
     (weighted value), ``grad_ratio`` = |dL/dz| / |dL_occ/dz| over the whole logit volume z, and
     ``cos_classes`` = cosine between its gradient and the CE's on the non-free class logits (how
-    much it pushes the classes the way the labels do). Averaged over the samples. The ratio, not the loss value, says which term drives training: gradient clipping
-    scales all terms together, so a term with ratio 100 leaves the CE ~1% of every update.
+    much it pushes the classes the way the labels do). Averaged over the samples. The ratio, not the
+    loss value, says which term drives training: gradient clipping scales all terms together, so a
+    term with ratio 100 leaves the CE ~1% of every update.
 
     With ``classes`` (Occ3D names), also ``push_<class>``: the term's gain in log p(label) on that
     class's voxels in the loss mask per unit descent step (:func:`class_push`), as a share of the
