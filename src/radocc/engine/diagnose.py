@@ -160,9 +160,8 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     import torch.nn.functional as F
 
     from radocc.data.dataset import OccDataset, collate
-    from radocc.distill import prob_kd_loss
-    from radocc.engine.module import (camera_inputs, occupancy_loss, predict_logits, rendered_distillation, rendered_losses,
-                                      select_mask)
+    from radocc.engine.module import (camera_inputs, occupancy_loss, predict_logits, prob_kd_term, rendered_distillation,
+                                      rendered_losses, select_mask)
     from radocc.engine.run import build_model, data_config, load_checkpoint
 
     if through not in ("logits", "params"):
@@ -202,8 +201,7 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
         terms = {"loss_occ": occupancy_loss(z, batch["semantics"], select_mask(batch, t.loss_mask), None)}
         terms.update(rendered_losses(rd, dcfg, batch, tz, z, torch.Generator().manual_seed(seed * 1_000_003 + j)))
         if t.lambda_prob_kd > 0:  # the occupancy-logit KD, as the training step takes it (the Swin-B recipe's third term)
-            terms["loss_prob_kd"] = t.lambda_prob_kd * prob_kd_loss(
-                tz, z, t.prob_kd_temperature, axis=t.prob_kd_axis, reduction=t.prob_kd_reduction)
+            terms["loss_prob_kd"] = prob_kd_term(t, tz, z)
         grads = {k: grad_of(v) for k, v in terms.items()}
         g_ce = grads["loss_occ"]
         if ids:

@@ -247,8 +247,7 @@ class OccupancyModule(L.LightningModule):
                 t_logits = tout["logits"]
             losses.update(self._render_losses(batch, t_logits, out["logits"]))
             if t.lambda_prob_kd > 0:
-                losses["loss_prob_kd"] = t.lambda_prob_kd * prob_kd_loss(
-                    tout["logits"], out["logits"], t.prob_kd_temperature, axis=t.prob_kd_axis, reduction=t.prob_kd_reduction)
+                losses["loss_prob_kd"] = prob_kd_term(t, tout["logits"], out["logits"])
             if t.lambda_feature_kd > 0:
                 f_t, f_s = tout["features"], out["features"]
                 if f_t.shape[1] != f_s.shape[1]:
@@ -339,6 +338,13 @@ def rendered_distillation(cfg: ModelConfig, t=None) -> RenderedDistillation:
                                 rdc_temperature=t.rdc_temperature, kl_reduction=t.kl_reduction,
                                 ray_balance=t.ray_balance, fixed_stepsize=cfg.student.depth_step,
                                 lambda_render_depth=t.lambda_render_depth, lambda_render_sem=t.lambda_render_sem)
+
+
+def prob_kd_term(t, teacher_logits: Tensor, student_logits: Tensor) -> Tensor:
+    """The ``[train]`` table ``t``'s weighted occupancy-logit KD: ``lambda_prob_kd`` x :func:`prob_kd_loss`
+    at its temperature, axis and reduction, on (B, C+1, X, Y, Z) teacher and student logits."""
+    return t.lambda_prob_kd * prob_kd_loss(teacher_logits, student_logits, t.prob_kd_temperature, axis=t.prob_kd_axis,
+                                           reduction=t.prob_kd_reduction)
 
 
 def rendered_losses(distill: RenderedDistillation, cfg: ModelConfig, batch: dict, teacher_logits: Tensor | None,
