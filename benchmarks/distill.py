@@ -12,7 +12,12 @@ count is printed), the fixed sampler, softplus density, the authors' RDC and the
 full distillation training step (the frozen teacher's forward, the student's step and the
 distillation call) against the student's step, the ratio the paper reports as 1.52x (supp. Table 1).
 
-    python benchmarks/distill.py [--rays 4096 16384 67584] [--recipe authors_r50 --index I] [--json out.json]
+``--precision bf16-mixed`` also times the recipe's student step and full distillation step with the
+student's and the teacher's forward passes under bfloat16 autocast (``[train] precision``; the losses and
+the rendering stay float32), beside the float32 ones in the same run.
+
+    python benchmarks/distill.py [--rays 4096 16384 67584] [--recipe authors_r50 --index I] [--precision bf16-mixed]
+                                 [--json out.json]
 """
 from __future__ import annotations
 
@@ -89,6 +94,8 @@ def main(argv=None):
     ap.add_argument("--stand-in", action="store_true", help="time the stand-in student, not configs/tiny.toml")
     ap.add_argument("--recipe", default=None, help="also time this recipe (configs/recipes/) on a real sample")
     ap.add_argument("--index", default=None, help="index of the world the --recipe sample comes from")
+    ap.add_argument("--precision", default="32", choices=["32", "bf16-mixed"],
+                    help="also time the --recipe steps at this precision, beside float32")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -220,6 +227,8 @@ def recipe_rows(args, student, opt) -> dict:
     print(f"\n{args.recipe} on a real sample: {rays} LiDAR-pixel rays; student step {t_student:.3f} s, "
           f"distillation call {t_call:.3f} s ({t_call / t_student:.1%}), teacher forward {t_teacher:.3f} s, "
           f"full distillation step {t_full:.3f} s = {t_full / t_student:.2f}x the student step")
+    if args.precision == "bf16-mixed":
+        row["bf16_mixed"] = bf16_rows(batch, student, opt, teacher, rd, cfg, target, args.repeats, t_student)
     if n_bins:
         print(f"fixed sampler: {n_bins} samples a ray, {kept / (rays * n_bins):.1%} of them inside the box and rendered; "
               f"rendering all of them (the reference path) the call takes {t_call_all:.3f} s, "
@@ -227,6 +236,46 @@ def recipe_rows(args, student, opt) -> dict:
         print(f"the fixed sampler alone: {t_samp:.3f} s generating each ray's window of k around the box, "
               f"{t_samp_all:.3f} s generating all N and filtering ({t_samp_all / t_samp:.2f}x)")
     return row
+
+
+def bf16_rows(batch, student, opt, teacher, rd, cfg, target, repeats, t_student32) -> dict:
+    """The student step, the teacher's forward and the full distillation step with the forward passes
+    under bfloat16 autocast, as ``[train] precision = "bf16-mixed"`` trains (losses and rendering in float32)."""
+    from radocc.engine.module import camera_inputs, rendered_losses
+
+    def ac():
+        return torch.autocast("cpu", torch.bfloat16)
+
+    def student_only():
+        opt.zero_grad()
+        with ac():
+            logits = student(**camera_inputs(batch))["logits"]
+        F.cross_entropy(logits.float(), target).backward()
+        opt.step()
+
+    def full_step():
+        opt.zero_grad()
+        with torch.no_grad(), ac():
+            tl = teacher(batch["points"], **camera_inputs(batch))["logits"].float()
+        with ac():
+            logits = student(**camera_inputs(batch))["logits"].float()
+        losses = rendered_losses(rd, cfg, batch, tl, logits, torch.Generator().manual_seed(0))
+        (F.cross_entropy(logits, target) + sum(losses.values())).backward()
+        opt.step()
+
+    def teacher_fwd():
+        with torch.no_grad(), ac():
+            teacher(batch["points"], **camera_inputs(batch))
+
+    student_only()
+    full_step()
+    t_student, t_full, t_teacher = timed(student_only, repeats), timed(full_step, repeats), timed(teacher_fwd, repeats)
+    print(f"bf16-mixed: student step {t_student:.3f} s ({t_student / t_student32:.2f}x the float32 one), teacher forward "
+          f"{t_teacher:.3f} s, full distillation step {t_full:.3f} s = {t_full / t_student:.2f}x the bf16 student step, "
+          f"{t_full / t_student32:.2f}x the float32 student step")
+    return {"student_step_seconds": t_student, "teacher_forward_seconds": t_teacher, "full_step_seconds": t_full,
+            "full_step_ratio": t_full / t_student, "full_step_ratio_to_float32_student": t_full / t_student32,
+            "student_step_speedup": t_student32 / t_student}
 
 
 if __name__ == "__main__":

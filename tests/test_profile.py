@@ -26,3 +26,17 @@ def test_profile_measures_presets_side_by_side(tmp_path, capsys):
     ratio = rows[b][0]["train_s"] / rows[a][0]["train_s"]
     assert f"({ratio:.2f}x {a})" in out  # the side-by-side line: each student step against the first preset's
     assert out.count("top operators (torch.profiler, 3 steps)") == 2 and "Self CPU" in out
+
+
+def test_profile_times_each_preset_at_each_precision(tmp_path, capsys):
+    from radocc.cli import main
+
+    a = _small(tmp_path, "study")
+    assert main(["profile", "--config", a, "--precision", "32,bf16-mixed", "--repeats", "1", "--rays", "256", "--json"]) == 0
+    out = capsys.readouterr().out
+    rows = json.loads(out.strip().splitlines()[-1])
+    assert list(rows) == [f"{a}@32", f"{a}@bf16-mixed"] and all(len(r) == 3 for r in rows.values())
+    ratio = rows[f"{a}@bf16-mixed"][0]["train_s"] / rows[f"{a}@32"][0]["train_s"]
+    assert f"({ratio:.2f}x {a}@32)" in out
+    assert main(["profile", "--config", a, "--precision", "16-mixed", "--repeats", "1"]) == 2
+    assert "precision must be one of ('32', 'bf16-mixed'), got '16-mixed'" in capsys.readouterr().out

@@ -28,14 +28,25 @@ def _inputs(config: str, threads: int | None):
     return cfg, inp
 
 
-def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | None = None) -> list[dict]:
+def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | None = None,
+            precision: str | None = None) -> list[dict]:
+    """Seconds per sample of each model's training and inference at ``precision`` (``"32"`` or
+    ``"bf16-mixed"``; default: the preset's ``[train] precision``), as training runs them: forward passes
+    under the precision's autocast, losses and the distillation's rendering in float32."""
     import torch
     import torch.nn.functional as F
 
     from radocc.distill import RenderedDistillation
+    from radocc.engine.module import PRECISIONS
     from radocc.models import FusionTeacher, build_student
 
     cfg, inp = _inputs(config, threads)
+    precision = precision or cfg.train.precision
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+
+    def ac():
+        return torch.autocast("cpu", torch.bfloat16, enabled=precision == "bf16-mixed")
     grid = cfg.grid.build()
     h, w = cfg.student.image_size
     n_pts = 30000
@@ -57,28 +68,33 @@ def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | 
 
     def train_student():
         student.train()
-        F.cross_entropy(student(**inp)["logits"], target).backward()
+        with ac():
+            logits = student(**inp)["logits"]
+        F.cross_entropy(logits.float(), target).backward()
 
     def infer_student():
         student.eval()
-        with torch.no_grad():
+        with torch.no_grad(), ac():
             student(**inp)
 
     def train_teacher():
         teacher.train()
-        F.cross_entropy(teacher(pts, **inp)["logits"], target).backward()
+        with ac():
+            logits = teacher(pts, **inp)["logits"]
+        F.cross_entropy(logits.float(), target).backward()
 
     def infer_teacher():
         teacher.eval()
-        with torch.no_grad():
+        with torch.no_grad(), ac():
             teacher(pts, **inp)
 
     def train_distill():
         student.train()
         teacher.eval()
-        with torch.no_grad():
-            t_logits = teacher(pts, **inp)["logits"]
-        s_logits = student(**inp)["logits"]
+        with torch.no_grad(), ac():
+            t_logits = teacher(pts, **inp)["logits"].float()
+        with ac():
+            s_logits = student(**inp)["logits"].float()
         loss = F.cross_entropy(s_logits, target) + sum(distill(t_logits, s_logits, inp["K"], inp["cam2ego"], (h, w),
                                                                inp["img_aug"], inp["bda"], segments=seg).values())
         loss.backward()
@@ -118,10 +134,18 @@ def top_ops(config: str, limit: int = 12, threads: int | None = None) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    configs = [c.strip() for c in args.config.split(",") if c.strip()]
+    names = [c.strip() for c in args.config.split(",") if c.strip()]
+    precisions = [p.strip() for p in args.precision.split(",") if p.strip()] if args.precision else [None]
+    # each preset at each precision, side by side in this one run; a name is "preset" or "preset@precision"
+    runs = [(c, p) for c in names for p in precisions]
+    configs = [c if p is None else f"{c}@{p}" for c, p in runs]
     results = {}
-    for config in configs:
-        rows = profile(config, args.repeats, args.rays, args.threads)
+    for config, (name, prec) in zip(configs, runs):
+        try:
+            rows = profile(name, args.repeats, args.rays, args.threads, prec)
+        except ValueError as err:
+            print(f"radocc profile: {err}")
+            return 2
         results[config] = rows
         print(f"| Model ({config}) | Training (s/sample) | Inference (s/sample) | #Param |")
         print("| --- | ---: | ---: | ---: |")
@@ -133,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
         print("student training step, measured in this run: " + "; ".join(
             f"{c} {results[c][0]['train_s']:.3f} s ({results[c][0]['train_s'] / ref:.2f}x {configs[0]})" for c in configs))
     if args.ops:
-        for config in configs:
+        for config in names:
             print(f"\nstudent training step of {config}, top operators (torch.profiler, 3 steps):")
             print(top_ops(config, args.ops, args.threads))
     if args.json:
@@ -152,4 +176,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rays", type=int, default=4096, help="rays per distillation step")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--precision", default=None,
+                   help="comma-separated: 32, bf16-mixed; each preset is timed at each (default: its [train] precision)")
     p.set_defaults(func=run)

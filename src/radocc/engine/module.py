@@ -14,6 +14,8 @@ from radocc.models import FusionTeacher, ModelConfig, build_student
 from radocc.ops.lovasz import lovasz_softmax
 
 STAGES = ("teacher", "baseline", "distill")
+PRECISIONS = ("32", "bf16-mixed")
+"""The ``[train] precision`` values (Lightning's names)."""
 CAMERA_KEYS = ("images", "K", "cam2ego", "img_aug", "bda")
 
 
@@ -22,6 +24,20 @@ def camera_inputs(batch: dict) -> dict:
     if "history_images" in batch:
         out["history_images"], out["history_poses"] = batch["history_images"], batch["history_poses"]
     return out
+
+
+def float32_outputs(out: dict) -> dict:
+    """A model's outputs with every floating tensor (and list of them) as float32: what a forward under
+    bfloat16 autocast returns, made ready for losses computed in float32; float32 tensors pass as they are."""
+
+    def f32(v):
+        if isinstance(v, Tensor) and v.is_floating_point():
+            return v.float()
+        if isinstance(v, (list, tuple)):
+            return type(v)(f32(x) for x in v)
+        return v
+
+    return {k: f32(v) for k, v in out.items()}
 
 
 def select_mask(batch: dict, which: str) -> Tensor | None:
@@ -186,6 +202,8 @@ class OccupancyModule(L.LightningModule):
         if stage != "teacher" and cfg.student.kind == "tpv" and t.lambda_depth > 0:
             raise ValueError("[train] lambda_depth supervises the LSS lift's depth distribution; the TPV student has "
                              "none (set lambda_depth = 0)")
+        if t.precision not in PRECISIONS:
+            raise ValueError(f"[train] precision must be one of {PRECISIONS}, got {t.precision!r}")
         if t.ray_pixels not in RAY_PIXELS:
             raise ValueError(f"[train] ray_pixels must be one of {RAY_PIXELS}, got {t.ray_pixels!r}")
         if stage == "distill":
@@ -213,8 +231,12 @@ class OccupancyModule(L.LightningModule):
         return self.model(**camera_inputs(batch))
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
+        out = float32_outputs(self(batch))  # under "bf16-mixed" the forward ran in bfloat16
+        with torch.autocast(self.device.type, enabled=False):  # every loss and the rendering in float32
+            return self._training_losses(batch, out)
+
+    def _training_losses(self, batch: dict, out: dict) -> Tensor:
         t = self.cfg.train
-        out = self(batch)
         weight = self.class_weight if self.use_class_weight else None
         if t.supervision == "sparse":
             grid = self.cfg.grid.build()
@@ -239,8 +261,8 @@ class OccupancyModule(L.LightningModule):
             tout = None
             if t.teacher_source == "model" or t.lambda_prob_kd > 0 or t.lambda_feature_kd > 0:
                 teacher = self.frozen_teacher.to(self.device).eval()
-                with torch.no_grad():
-                    tout = teacher(batch["points"], **camera_inputs(batch))
+                with torch.no_grad(), torch.autocast(self.device.type, torch.bfloat16, enabled=t.precision == "bf16-mixed"):
+                    tout = float32_outputs(teacher(batch["points"], **camera_inputs(batch)))
             if t.teacher_source == "labels":  # the oracle: no teacher forward needed for the rendered losses
                 t_logits = oracle_logits(batch["semantics"], out["logits"].shape[1]).to(out["logits"].dtype)
             else:

@@ -277,7 +277,7 @@ def train(cfg: ModelConfig, index: str, stage: str, out: str | Path, teacher_ckp
     ckpt_cb = ModelCheckpoint(dirpath=out, filename="last", save_last=False, every_n_train_steps=max(1, min(t.checkpoint_every, t.max_steps)),
                               save_top_k=1, enable_version_counter=False)
     trainer = L.Trainer(max_steps=t.max_steps, accelerator="auto", devices=devices, num_nodes=num_nodes,
-                        strategy="ddp" if devices > 1 or num_nodes > 1 else "auto", gradient_clip_val=t.grad_clip, callbacks=[ckpt_cb, *extra, *(callbacks or [])],
+                        strategy="ddp" if devices > 1 or num_nodes > 1 else "auto", gradient_clip_val=t.grad_clip, precision=t.precision, callbacks=[ckpt_cb, *extra, *(callbacks or [])],
                         logger=[CSVLogger(out, name="logs"), TensorBoardLogger(out, name="tb")], enable_progress_bar=progress,
                         log_every_n_steps=max(1, min(10, t.max_steps // 2)), enable_model_summary=False, num_sanity_val_steps=0, deterministic=False,
                         plugins=[_atomic_checkpoint_io()], use_distributed_sampler=False, max_epochs=-1)

@@ -170,6 +170,11 @@ class TrainConfig:
     """AdamW weight decay."""
     grad_clip: float = 5.0
     """Gradient-norm clip."""
+    precision: str = "32"
+    """Lightning's training precision: ``"32"`` (float32) or ``"bf16-mixed"`` (the forward passes of the
+    model and of a distillation's frozen teacher under bfloat16 autocast; every loss, the rendering and
+    the weights stay float32). bf16 is faster only where the hardware has it (CPUs with AVX512-BF16 or
+    AMX, recent GPUs); elsewhere it is emulated and slower. Evaluation always runs in float32."""
     warmup_iters: int = 200
     """Linear warm-up length (iterations)."""
     warmup_ratio: float = 0.001

@@ -178,7 +178,7 @@ class TPVStudent(nn.Module):
                 q = layer.norms[0](q + layer.hybrid(q, maps, shapes, href))
             qc = q[batch_of[:, None], order]  # (BN, top, C)
             cross = layer.cross(qc, value, [(h, w)], ref_sel, key_mask=keep)  # (BN, top, C), 0 where padded
-            acc = q.new_zeros(b, nq, c).index_put_((batch_of[:, None].expand_as(order), order), cross, accumulate=True)
+            acc = q.new_zeros(b, nq, c).index_put_((batch_of[:, None].expand_as(order), order), cross.to(q.dtype), accumulate=True)
             q = layer.norms[1](q + acc / count[..., None])
             q = layer.norms[2](q + layer.ffn(q))
         out = {}

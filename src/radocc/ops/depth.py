@@ -10,9 +10,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from radocc.ops.grid import float32_geometry
+
 __all__ = ["project_points", "depth_map_from_points", "pixel_maps_from_points", "depth_bin_index"]
 
 
+@float32_geometry
 def project_points(points: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor | None = None
                    ) -> tuple[Tensor, Tensor]:
     """Project ego points into every view's augmented image.

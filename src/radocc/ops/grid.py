@@ -6,12 +6,30 @@ and has its centre at ``lower + v*(i + 0.5)``. The grid box is ``[lower, upper]`
 """
 from __future__ import annotations
 
+import contextlib
+import functools
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-__all__ = ["VoxelGrid"]
+__all__ = ["VoxelGrid", "float32_geometry"]
+
+
+def float32_geometry(fn):
+    """Decorator: ``fn`` runs with every active autocast region switched off, so camera geometry
+    (projections, frustum points, voxel indices) stays float32 inside a bfloat16/float16 forward: a
+    point 45 m away holds only about 0.25 m of precision in bfloat16. Outside autocast it changes nothing."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with contextlib.ExitStack() as stack:
+            for device in ("cpu", "cuda"):
+                if torch.is_autocast_enabled(device):
+                    stack.enter_context(torch.autocast(device, enabled=False))
+            return fn(*args, **kwargs)
+
+    return wrapper
 
 
 @dataclass(frozen=True)

@@ -9,11 +9,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from radocc.ops.grid import VoxelGrid
+from radocc.ops.grid import VoxelGrid, float32_geometry
 
 __all__ = ["frustum_points", "voxel_pool_index", "voxel_pool", "warp_volume"]
 
 
+@float32_geometry
 def frustum_points(
     K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor, feat_hw: tuple[int, int], image_hw: tuple[int, int],
     depths: Tensor,
@@ -62,10 +63,13 @@ def voxel_pool(features: Tensor, index: Tensor, inside: Tensor, batch_size: int,
     # points outside the grid go to one extra dump row that is dropped (no boolean indexing, so the
     # op keeps static shapes and exports to ONNX)
     flat_i = torch.where(inside.reshape(-1), index.reshape(-1), torch.full_like(index.reshape(-1), n))
-    vol = features.new_zeros(n + 1, c).index_add(0, flat_i, features.reshape(-1, c))
+    # sums in at least float32: a bfloat16 feature (autocast) would lose its low bits to every point added
+    acc = torch.promote_types(features.dtype, torch.float32)
+    vol = features.new_zeros(n + 1, c, dtype=acc).index_add(0, flat_i, features.reshape(-1, c).to(acc))
     return vol[:n].view(batch_size, *grid.shape, c).permute(0, 4, 1, 2, 3).contiguous()
 
 
+@float32_geometry
 def warp_volume(volume: Tensor, cur_from_prev: Tensor, grid: VoxelGrid) -> Tensor:
     """Resample a previous frame's volume into the current frame (trilinear, zeros outside).
 
@@ -75,10 +79,11 @@ def warp_volume(volume: Tensor, cur_from_prev: Tensor, grid: VoxelGrid) -> Tenso
     Returns:
         (B, C, X, Y, Z) in the current frame. The identity transform returns ``volume`` exactly.
     """
-    b = volume.shape[0]
+    b, dtype = volume.shape[0], volume.dtype
+    volume = volume.to(torch.promote_types(dtype, torch.float32))  # float32 sample positions and weights
     centres = grid.centers(volume.device, volume.dtype).reshape(-1, 3)  # current-frame voxel centres
     prev_from_cur = torch.linalg.inv(cur_from_prev.to(volume.dtype))
     p = centres[None] @ prev_from_cur[:, :3, :3].transpose(1, 2) + prev_from_cur[:, None, :3, 3]
     lo, hi = grid.lower_tensor(volume.device, volume.dtype), grid.upper_tensor(volume.device, volume.dtype)
     g = ((p - lo) / (hi - lo) * 2 - 1).flip(-1).view(b, *grid.shape, 3)
-    return F.grid_sample(volume, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return F.grid_sample(volume, g, mode="bilinear", padding_mode="zeros", align_corners=False).to(dtype)
