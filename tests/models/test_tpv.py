@@ -143,3 +143,16 @@ def test_a_tpv_checkpoint_where_a_dense_student_is_expected_gets_one_clear_messa
         load_state(dense, tpv.state_dict(), cfg, "baseline", "x.ckpt")
     with pytest.raises(ValueError, match=r'holds a dense \(LSS\) student.s weights; this distill model is a TPV'):
         load_state(tpv, dense.state_dict(), cfg, "distill", "y.ckpt")
+
+
+def test_tpv_student_runs_under_bf16_autocast_close_to_float32():
+    # [train] precision = "bf16-mixed": the cross-attention scatter sums bfloat16 rows into a float32 accumulator
+    torch.manual_seed(0)
+    st = TPVStudent(_cfg()).eval()
+    inp = _inputs(aug=True)
+    with torch.no_grad():
+        ref = st(**inp)["logits"]
+        with torch.autocast("cpu", torch.bfloat16):
+            got = st(**inp)["logits"]
+    assert got.dtype == torch.bfloat16
+    assert ((got.float() - ref).norm() / ref.norm()) < 2e-2  # measured on the tpv_tiny preset: 2.2e-3
