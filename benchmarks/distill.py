@@ -178,28 +178,14 @@ def recipe_rows(args, student, opt) -> dict:
         logits = student(**camera_inputs(batch))["logits"].detach().requires_grad_()
         sum(rendered_losses(rd, cfg, batch, t_logits, logits, torch.Generator().manual_seed(0)).values()).backward()
 
-    def student_only():
-        opt.zero_grad()
-        F.cross_entropy(student(**camera_inputs(batch))["logits"], target).backward()
-        opt.step()
-
-    def full_step():
-        opt.zero_grad()
-        with torch.no_grad():
-            tl = teacher(batch["points"], **camera_inputs(batch))["logits"]
-        logits = student(**camera_inputs(batch))["logits"]
-        losses = rendered_losses(rd, cfg, batch, tl, logits, torch.Generator().manual_seed(0))
-        (F.cross_entropy(logits, target) + sum(losses.values())).backward()
-        opt.step()
-
+    student_only, full_step, teacher_forward = training_steps(batch, student, opt, teacher, rd, cfg, target, "32")
     student_only()
     full_step()
     t_student = timed(student_only, args.repeats)
     t_fwd = timed(lambda: student(**camera_inputs(batch)), args.repeats)
     t_call = timed(distill_only, args.repeats) - t_fwd
     t_full = timed(full_step, args.repeats)
-    with torch.no_grad():
-        t_teacher = timed(lambda: teacher(batch["points"], **camera_inputs(batch)), args.repeats)
+    t_teacher = timed(teacher_forward, args.repeats)
     # the reference path beside it: every one of the N samples of every ray rendered
     rd.fixed_drop_outside = False
     t_call_all = timed(distill_only, args.repeats) - t_fwd if rd.sampler == "fixed" else t_call
@@ -238,13 +224,13 @@ def recipe_rows(args, student, opt) -> dict:
     return row
 
 
-def bf16_rows(batch, student, opt, teacher, rd, cfg, target, repeats, t_student32) -> dict:
-    """The student step, the teacher's forward and the full distillation step with the forward passes
-    under bfloat16 autocast, as ``[train] precision = "bf16-mixed"`` trains (losses and rendering in float32)."""
+def training_steps(batch, student, opt, teacher, rd, cfg, target, precision: str):
+    """(student step, full distillation step, teacher forward) as ``[train] precision`` trains them: the forward
+    passes under bfloat16 autocast for ``"bf16-mixed"``, the losses and the rendering in float32 either way."""
     from radocc.engine.module import camera_inputs, rendered_losses
 
     def ac():
-        return torch.autocast("cpu", torch.bfloat16)
+        return torch.autocast("cpu", torch.bfloat16, enabled=precision == "bf16-mixed")
 
     def student_only():
         opt.zero_grad()
@@ -263,10 +249,16 @@ def bf16_rows(batch, student, opt, teacher, rd, cfg, target, repeats, t_student3
         (F.cross_entropy(logits, target) + sum(losses.values())).backward()
         opt.step()
 
-    def teacher_fwd():
+    def teacher_forward():
         with torch.no_grad(), ac():
             teacher(batch["points"], **camera_inputs(batch))
 
+    return student_only, full_step, teacher_forward
+
+
+def bf16_rows(batch, student, opt, teacher, rd, cfg, target, repeats, t_student32) -> dict:
+    """The student step, the teacher's forward and the full distillation step at ``"bf16-mixed"``."""
+    student_only, full_step, teacher_fwd = training_steps(batch, student, opt, teacher, rd, cfg, target, "bf16-mixed")
     student_only()
     full_step()
     t_student, t_full, t_teacher = timed(student_only, repeats), timed(full_step, repeats), timed(teacher_fwd, repeats)
@@ -276,7 +268,6 @@ def bf16_rows(batch, student, opt, teacher, rd, cfg, target, repeats, t_student3
     return {"student_step_seconds": t_student, "teacher_forward_seconds": t_teacher, "full_step_seconds": t_full,
             "full_step_ratio": t_full / t_student, "full_step_ratio_to_float32_student": t_full / t_student32,
             "student_step_speedup": t_student32 / t_student}
-
 
 if __name__ == "__main__":
     main()

@@ -37,13 +37,12 @@ def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | 
     import torch.nn.functional as F
 
     from radocc.distill import RenderedDistillation
-    from radocc.engine.module import PRECISIONS
+    from radocc.engine.module import check_precision
     from radocc.models import FusionTeacher, build_student
 
     cfg, inp = _inputs(config, threads)
     precision = precision or cfg.train.precision
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    check_precision(precision)
 
     def ac():
         return torch.autocast("cpu", torch.bfloat16, enabled=precision == "bf16-mixed")

@@ -40,6 +40,12 @@ def float32_outputs(out: dict) -> dict:
     return {k: f32(v) for k, v in out.items()}
 
 
+def check_precision(precision: str) -> None:
+    """Refuses a ``[train] precision`` that is not one of :data:`PRECISIONS`."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"[train] precision must be one of {PRECISIONS}, got {precision!r}")
+
+
 def select_mask(batch: dict, which: str) -> Tensor | None:
     if which == "camera":
         return batch["mask_camera"]
@@ -202,8 +208,7 @@ class OccupancyModule(L.LightningModule):
         if stage != "teacher" and cfg.student.kind == "tpv" and t.lambda_depth > 0:
             raise ValueError("[train] lambda_depth supervises the LSS lift's depth distribution; the TPV student has "
                              "none (set lambda_depth = 0)")
-        if t.precision not in PRECISIONS:
-            raise ValueError(f"[train] precision must be one of {PRECISIONS}, got {t.precision!r}")
+        check_precision(t.precision)
         if t.ray_pixels not in RAY_PIXELS:
             raise ValueError(f"[train] ray_pixels must be one of {RAY_PIXELS}, got {t.ray_pixels!r}")
         if stage == "distill":
@@ -231,11 +236,28 @@ class OccupancyModule(L.LightningModule):
         return self.model(**camera_inputs(batch))
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
-        out = float32_outputs(self(batch))  # under "bf16-mixed" the forward ran in bfloat16
-        with torch.autocast(self.device.type, enabled=False):  # every loss and the rendering in float32
-            return self._training_losses(batch, out)
+        # both forwards under the precision plugin's autocast (bfloat16 for "bf16-mixed"), the losses and the
+        # rendering in float32
+        out = float32_outputs(self(batch))
+        tout = self._teacher_outputs(batch)
+        with torch.autocast(self.device.type, enabled=False):
+            return self._training_losses(batch, out, tout)
 
-    def _training_losses(self, batch: dict, out: dict) -> Tensor:
+    def _distilling(self) -> bool:
+        """Whether this step adds the distillation losses (``distill_start`` leaves the first steps to the baseline)."""
+        t = self.cfg.train
+        return self.stage == "distill" and self.global_step >= int(t.distill_start * t.max_steps)
+
+    def _teacher_outputs(self, batch: dict) -> dict | None:
+        """The frozen teacher's outputs (float32) when this step's losses need them, else None."""
+        t = self.cfg.train
+        if not self._distilling() or not (t.teacher_source == "model" or t.lambda_prob_kd > 0 or t.lambda_feature_kd > 0):
+            return None
+        teacher = self.frozen_teacher.to(self.device).eval()
+        with torch.no_grad():
+            return float32_outputs(teacher(batch["points"], **camera_inputs(batch)))
+
+    def _training_losses(self, batch: dict, out: dict, tout: dict | None) -> Tensor:
         t = self.cfg.train
         weight = self.class_weight if self.use_class_weight else None
         if t.supervision == "sparse":
@@ -257,12 +279,7 @@ class OccupancyModule(L.LightningModule):
         if t.lambda_depth > 0 and self.stage != "teacher":
             bins = depth_targets(batch, self.cfg.student, tuple(out["depth"].shape[-2:]))
             losses["loss_depth"] = t.lambda_depth * depth_loss(out["depth"], bins)
-        if self.stage == "distill" and self.global_step >= int(t.distill_start * t.max_steps):
-            tout = None
-            if t.teacher_source == "model" or t.lambda_prob_kd > 0 or t.lambda_feature_kd > 0:
-                teacher = self.frozen_teacher.to(self.device).eval()
-                with torch.no_grad(), torch.autocast(self.device.type, torch.bfloat16, enabled=t.precision == "bf16-mixed"):
-                    tout = float32_outputs(teacher(batch["points"], **camera_inputs(batch)))
+        if self._distilling():
             if t.teacher_source == "labels":  # the oracle: no teacher forward needed for the rendered losses
                 t_logits = oracle_logits(batch["semantics"], out["logits"].shape[1]).to(out["logits"].dtype)
             else:
