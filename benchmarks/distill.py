@@ -126,8 +126,11 @@ def main(argv=None):
         F.cross_entropy(run_student(images), target).backward()
         opt.step()
 
+    with torch.no_grad():
+        student_logits = run_student(images)  # the call is timed on these, with no student forward in it
+
     def distill_call(rd):
-        logits = run_student(images).detach().requires_grad_()  # time the distillation part only
+        logits = student_logits.detach().requires_grad_()
         losses = rd(teacher_logits, logits, K[None], T[None], (H, W), segments=seg)
         sum(losses.values()).backward()
 
@@ -139,9 +142,8 @@ def main(argv=None):
     print(f"  {'rays':>7s} {'distill s':>10s} {'ratio to step':>14s}")
     for n in args.rays:
         rd = RenderedDistillation(GRID, num_rays=n)
-        t_fwd = timed(lambda: run_student(images), args.repeats)
         distill_call(rd)
-        t_total = timed(lambda: distill_call(rd), args.repeats) - t_fwd  # remove the student forward it re-runs
+        t_total = timed(lambda: distill_call(rd), args.repeats)
         rows.append({"rays": n, "distill_seconds": t_total, "ratio_to_student_step": t_total / t_step})
         print(f"  {n:7d} {t_total:10.3f} {t_total / t_step:13.1%}")
     doc = {"benchmark": "distill", "grid": GRID.shape, "image": [H, W], "student_step_seconds": t_step,
@@ -173,22 +175,22 @@ def recipe_rows(args, student, opt) -> dict:
 
     with torch.no_grad():
         t_logits = teacher(batch["points"], **camera_inputs(batch))["logits"]
+        s_logits = student(**camera_inputs(batch))["logits"]
 
-    def distill_only():
-        logits = student(**camera_inputs(batch))["logits"].detach().requires_grad_()
+    def distill_only():  # the call alone: rendering, losses and their backward to the student's logits
+        logits = s_logits.detach().requires_grad_()
         sum(rendered_losses(rd, cfg, batch, t_logits, logits, torch.Generator().manual_seed(0)).values()).backward()
 
     student_only, full_step, teacher_forward = training_steps(batch, student, opt, teacher, rd, cfg, target, "32")
     student_only()
     full_step()
     t_student = timed(student_only, args.repeats)
-    t_fwd = timed(lambda: student(**camera_inputs(batch)), args.repeats)
-    t_call = timed(distill_only, args.repeats) - t_fwd
+    t_call = timed(distill_only, args.repeats)
     t_full = timed(full_step, args.repeats)
     t_teacher = timed(teacher_forward, args.repeats)
     # the reference path beside it: every one of the N samples of every ray rendered
     rd.fixed_drop_outside = False
-    t_call_all = timed(distill_only, args.repeats) - t_fwd if rd.sampler == "fixed" else t_call
+    t_call_all = timed(distill_only, args.repeats) if rd.sampler == "fixed" else t_call
     rd.fixed_drop_outside = True
     distill_only()
     n_bins = authors_num_samples(rd.grid, rd.fixed_stepsize) if rd.sampler == "fixed" else None

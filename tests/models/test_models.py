@@ -157,8 +157,9 @@ def test_configs_refuse_unknown_and_mistyped_fields(tmp_path):
         CameraStudent(dataclasses.replace(_small("tiny"), student=dataclasses.replace(_small("tiny").student, backbone_weights="/nope.pth")))
 
 
-@pytest.mark.parametrize("lift_upsample,neck_stride", [(1, 16), (2, 16), (1, 8)])
-def test_onnx_and_pt2_exports_equal_pytorch_without_deprecation_warnings(tmp_path, lift_upsample, neck_stride):
+@pytest.mark.parametrize("lift_upsample,neck_stride,lift", [(1, 16, {}), (2, 16, {}), (1, 8, {}),
+                                                            (1, 8, {"depth_blocks": 1, "lift_evidence": True})])
+def test_onnx_and_pt2_exports_equal_pytorch_without_deprecation_warnings(tmp_path, lift_upsample, neck_stride, lift):
     import warnings
 
     import numpy as np
@@ -167,9 +168,11 @@ def test_onnx_and_pt2_exports_equal_pytorch_without_deprecation_warnings(tmp_pat
 
     from radocc.models.export import export_student
 
-    cfg = _small("tiny", lift_upsample=lift_upsample, neck_stride=neck_stride)
+    cfg = _small("tiny", lift_upsample=lift_upsample, neck_stride=neck_stride, **lift)
     torch.manual_seed(0)
     st = CameraStudent(cfg).eval()
+    if st.view.depth_branch is not None:  # a trained branch: its last layer is no longer zero
+        torch.nn.init.normal_(st.view.depth_branch[-1].weight, std=0.3)
     K, T = nuscenes_rig(64, 96)
     with warnings.catch_warnings():
         warnings.simplefilter("error", DeprecationWarning)  # the legacy exporters warn; torch.export does not
@@ -247,3 +250,55 @@ def test_depth_branch_starts_as_the_plain_lift_and_learns():
     assert branch[-1].weight.grad.abs().sum() > 0  # the zero layer moves first; the rest follow once it has
     with pytest.raises(ValueError, match="depth_blocks must be >= 0"):
         CameraStudent(dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, depth_blocks=-1)))
+
+
+def test_depth_evidence_is_where_the_ray_ends_passes_and_is_hidden():
+    from radocc.models.student import depth_evidence
+
+    onehot = torch.zeros(1, 5)
+    onehot[0, 2] = 1.0
+    ev = depth_evidence(onehot)[0]  # (3, D)
+    assert torch.equal(ev, torch.tensor([[0, 0, 1, 0, 0], [1, 1, 0, 0, 0], [0, 0, 0, 1, 1]], dtype=torch.float32))
+    p = torch.rand(4, 7, 2, 3, dtype=torch.float64).softmax(1)
+    ev = depth_evidence(p)
+    for d in range(7):  # against the sums written out
+        assert torch.allclose(ev[:, 1, d], p[:, d + 1 :].sum(1)) and torch.allclose(ev[:, 2, d], p[:, :d].sum(1))
+    assert torch.allclose(ev.sum(1), torch.ones_like(p))
+    assert torch.autograd.gradcheck(depth_evidence, (p.clone().requires_grad_(),))
+
+
+def test_lift_evidence_pools_ends_passes_and_hidden_points_per_voxel():
+    """A lift whose every ray ends in depth bin k: the evidence channels are log1p of, per voxel, the
+    count of bin-k points (ends), of points in front of them (passes) and behind (hidden); the features
+    are the plain lift's, the encoder takes 3 more channels, the depth logits get the evidence's gradient."""
+    from radocc.ops.voxel_pool import voxel_pool_index
+
+    cfg = _small("tiny")
+    plain = CameraStudent(cfg).eval()
+    ev_cfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, lift_evidence=True))
+    st = CameraStudent(ev_cfg).eval()
+    assert set(st.state_dict()) == set(plain.state_dict())
+    assert st.encoder[0].weight.shape[1] == plain.encoder[0].weight.shape[1] + 3
+    view, k = st.view, 30
+    with torch.no_grad():
+        view.net.weight.zero_()
+        view.net.bias.zero_()
+        view.net.bias[k] = 50.0  # every pixel's depth: bin k
+        view.net.bias[len(view.depths):] = 1.0  # context features 1
+    args = _inputs()
+    f = torch.randn(1, 6, cfg.student.neck_channels, 4, 6)
+    with torch.no_grad():
+        vol, _ = view(f, args["K"], args["cam2ego"], args["img_aug"], args["bda"], (64, 96))
+        pts = frustum_points(args["K"], args["cam2ego"], args["img_aug"], args["bda"], (4, 6), (64, 96), view.depths)
+        index, inside = voxel_pool_index(pts, view.grid)  # (1, 6, D, 4, 6)
+    bins = torch.arange(len(view.depths)).view(1, 1, -1, 1, 1).expand_as(index)
+    c = view.c
+    for ch, sel in enumerate([bins == k, bins < k, bins > k]):
+        counts = torch.bincount(index[inside & sel], minlength=view.grid.num_voxels).float()
+        assert torch.allclose(vol[0, c + ch].reshape(-1), torch.log1p(counts), atol=1e-4)
+    ends = torch.bincount(index[inside & (bins == k)], minlength=view.grid.num_voxels).float()
+    assert torch.allclose(vol[0, :c].reshape(c, -1), ends.expand(c, -1), atol=1e-3)  # the features: p = 1 at bin k
+    view.net.bias.data[k] = 0.0
+    vol, _ = view(f, args["K"], args["cam2ego"], args["img_aug"], args["bda"], (64, 96))
+    vol[:, c:].sum().backward()  # the evidence alone reaches the depth logits (the features were cut out)
+    assert view.net.bias.grad[: len(view.depths)].abs().sum() > 0

@@ -65,6 +65,12 @@ class StudentConfig:
     the lift's depth logits (0 = the lift's 1x1 convolution alone). BEVDet's DepthNet gives depth its
     own deeper branch, since a 1x1 convolution sees one feature pixel; the branch's last layer starts
     at zero, so a student starts as without it."""
+    lift_evidence: bool = False
+    """The LSS lift also pools each frustum point's depth evidence into the volume (3 more channels, as
+    ``log1p`` of their sums): the probability that its ray ends there, passes it (free space) or ended
+    before it (hidden). Not in BEVDet or the paper; the study student paints free space in front of
+    surfaces along the camera rays (docs/results.md), which the p(d)-weighted features cannot tell
+    from a surface the ray is unsure of."""
     context_channels: int = 64
     """Channels of the lifted volume."""
     history: int = 0

@@ -44,24 +44,18 @@ class DeployedStudent(nn.Module):
         self.register_buffer("order", order)
         self.register_buffer("starts", ends - counts)
         self.register_buffer("ends", ends)
-        self.depth_bins = int(student.view.depths.numel())
 
     def forward(self, images: Tensor) -> Tensor:
         s = self.s
-        b, n = images.shape[:2]
         f = s.neck(*s.backbone(images.flatten(0, 1)))
         if s.lift_upsample > 1:
             f = torch.nn.functional.interpolate(f, scale_factor=s.lift_upsample, mode="bilinear", align_corners=False)
-        x = s.view.net(f)
-        d = self.depth_bins
-        depth = x[:, :d].softmax(1)
-        ctx = x[:, d:]
-        c = s.view.c
-        lifted = (depth[:, None] * ctx[:, :, None]).view(b, n, c, d, f.shape[-2], f.shape[-1]).permute(0, 1, 3, 4, 5, 2)
+        _, lifted = s.view.lift(f)
+        c = s.view.out_channels
         pts = lifted.reshape(-1, c)[self.order].double()  # (M, C), sorted by voxel (batch 1)
         cs = torch.cat([pts.new_zeros(1, c), torch.cumsum(pts, 0)], 0)
         vol = (cs[self.ends] - cs[self.starts]).float()  # (V, C)
-        vol = vol.view(1, *s.grid.shape, c).permute(0, 4, 1, 2, 3)
+        vol = s.view.finish(vol.view(1, *s.grid.shape, c).permute(0, 4, 1, 2, 3))
         return s.decoder(s.encoder(vol))
 
 

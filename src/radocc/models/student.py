@@ -12,11 +12,31 @@ from radocc.ops import VoxelGrid
 from radocc.ops.voxel_pool import frustum_points, voxel_pool, voxel_pool_index, warp_volume
 
 
+def depth_evidence(depth: Tensor) -> Tensor:
+    """Where each frustum ray ends, passes and is hidden, from its depth distribution.
+
+    Args:
+        depth: (M, D, ...) probabilities over the D depth bins (dim 1), summing to 1.
+    Returns:
+        (M, 3, D, ...): p(d) (the ray ends in bin d), P(D > d) (it passes bin d: free-space
+        evidence) and P(D < d) (bin d lies behind where it ends); the three sum to 1 at every bin.
+        Differentiable (a cumulative sum).
+    """
+    cum = torch.cumsum(depth, 1)
+    return torch.stack([depth, 1.0 - cum, cum - depth], 1)
+
+
 class LSSViewTransform(nn.Module):
-    """Per-pixel depth distribution (softmax over bins) x context features, pooled into voxels."""
+    """Per-pixel depth distribution (softmax over bins) x context features, pooled into voxels.
+
+    With ``evidence=True`` each frustum point also carries its :func:`depth_evidence` (3 channels),
+    pooled like the features and then taken as ``log1p`` of the sums: per voxel, how much of the
+    rays through it end there, pass it and are hidden by then. The p(d)-weighted features alone leave
+    a weak voxel ambiguous (free space in front of a surface, or a place no ray reaches).
+    """
 
     def __init__(self, in_channels: int, context_channels: int, depths: Tensor, grid: VoxelGrid,
-                 depth_blocks: int = 0) -> None:
+                 depth_blocks: int = 0, evidence: bool = False) -> None:
         super().__init__()
         self.register_buffer("depths", depths, persistent=False)
         self.net = nn.Conv2d(in_channels, len(depths) + context_channels, 1)
@@ -30,25 +50,40 @@ class LSSViewTransform(nn.Module):
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
             self.depth_branch = nn.Sequential(*layers, last)
-        self.c, self.grid = context_channels, grid
+        self.c, self.grid, self.evidence = context_channels, grid, evidence
+        self.out_channels = context_channels + (3 if evidence else 0)
 
-    def forward(self, feats: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor,
-                image_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
-        """feats (B, N, C, h, w) -> volume (B, C_ctx, X, Y, Z) and depth probabilities (B, N, D, h, w)."""
-        b, n, c, h, w = feats.shape
-        f = feats.flatten(0, 1)
+    def lift(self, f: Tensor) -> tuple[Tensor, Tensor]:
+        """Features (M, C_in, h, w) -> depth probabilities (M, D, h, w) and the frustum points' values
+        (M, D, h, w, out_channels), before pooling (the export path pools them its own way)."""
         x = self.net(f)
-        logits = x[:, : len(self.depths)]
+        d = len(self.depths)
+        logits = x[:, :d]
         if self.depth_branch is not None:
             logits = logits + self.depth_branch(f)
         depth = logits.softmax(1)
-        ctx = x[:, len(self.depths):]
-        lifted = depth[:, None] * ctx[:, :, None]  # (BN, C, D, h, w)
-        lifted = lifted.view(b, n, self.c, len(self.depths), h, w).permute(0, 1, 3, 4, 5, 2)  # (B, N, D, h, w, C)
+        lifted = depth[:, None] * x[:, d:, None]  # (M, C, D, h, w)
+        if self.evidence:
+            lifted = torch.cat([lifted, depth_evidence(depth)], 1)
+        return depth, lifted.permute(0, 2, 3, 4, 1)
+
+    def finish(self, vol: Tensor) -> Tensor:
+        """The pooled sums (B, out_channels, X, Y, Z) as the volume the encoder takes: ``log1p`` of the
+        evidence channels (their sums grow with the number of rays through a voxel), features as pooled."""
+        if not self.evidence:
+            return vol
+        return torch.cat([vol[:, : self.c], torch.log1p(vol[:, self.c :])], 1)
+
+    def forward(self, feats: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor,
+                image_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
+        """feats (B, N, C, h, w) -> volume (B, out_channels, X, Y, Z) and depth probabilities (B, N, D, h, w)."""
+        b, n, c, h, w = feats.shape
+        depth, lifted = self.lift(feats.flatten(0, 1))
+        lifted = lifted.view(b, n, len(self.depths), h, w, self.out_channels)
         with torch.no_grad():
             pts = frustum_points(K, cam2ego, img_aug, bda, (h, w), image_hw, self.depths)
             index, inside = voxel_pool_index(pts, self.grid)
-        return voxel_pool(lifted, index, inside, b, self.grid), depth.view(b, n, -1, h, w)
+        return self.finish(voxel_pool(lifted, index, inside, b, self.grid)), depth.view(b, n, -1, h, w)
 
 
 def lift_feature_shape(image_hw: tuple[int, int], lift_upsample: int = 1, stride: int = 16) -> tuple[int, int]:
@@ -79,14 +114,14 @@ class CameraStudent(nn.Module):
         depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
         if s.depth_blocks < 0:
             raise ValueError(f"[student] depth_blocks must be >= 0, got {s.depth_blocks}")
-        self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid, s.depth_blocks)
+        self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid, s.depth_blocks, s.lift_evidence)
         self.history = s.history
         if s.lift_upsample < 1:
             raise ValueError(f"[student] lift_upsample must be >= 1, got {s.lift_upsample}")
         self.lift_upsample = s.lift_upsample
-        c = s.context_channels
-        self.temporal = conv3d_block(c * (s.history + 1), c) if s.history else nn.Identity()
-        self.encoder = conv3d_block(c, c)
+        c, cv = s.context_channels, self.view.out_channels
+        self.temporal = conv3d_block(cv * (s.history + 1), cv) if s.history else nn.Identity()
+        self.encoder = conv3d_block(cv, c)
         self.decoder = build_decoder(s.decoder, c, s.decoder_channels, s.decoder_blocks, s.num_classes, self.grid.shape[2])
         self.feature_channels = c
 
