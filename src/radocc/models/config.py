@@ -70,7 +70,7 @@ class StudentConfig:
     ``log1p`` of their sums): the probability that its ray ends there, passes it (free space) or ended
     before it (hidden). Not in BEVDet or the paper; the study student paints free space in front of
     surfaces along the camera rays (docs/results.md), which the p(d)-weighted features cannot tell
-    from a surface the ray is unsure of."""
+    from a surface the ray is unsure of. Measured there (sixteenth part, 3 seeds): no gain, -0.25 mIoU."""
     context_channels: int = 64
     """Channels of the lifted volume."""
     history: int = 0
