@@ -271,5 +271,6 @@ def bf16_rows(batch, student, opt, teacher, rd, cfg, target, repeats, t_student3
             "full_step_ratio": t_full / t_student, "full_step_ratio_to_float32_student": t_full / t_student32,
             "student_step_speedup": t_student32 / t_student}
 
+
 if __name__ == "__main__":
     main()
