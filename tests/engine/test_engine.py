@@ -216,7 +216,7 @@ def test_oracle_teacher_logits_are_the_labels():
     from radocc.engine.module import oracle_logits
     from radocc.ops import density_from_logits
 
-    labels = torch.randint(0, 18, (1, 4, 4, 2))
+    labels = torch.arange(32).remainder(18).view(1, 4, 4, 2)  # every class, free (17) included, whatever the RNG
     z = oracle_logits(labels, 18)
     assert torch.equal(z.argmax(1), labels) and set(z.unique().tolist()) == {-10.0, 10.0}
     # as a density: a labelled voxel is opaque within one 0.4 m voxel, a free one transparent
@@ -434,6 +434,31 @@ def test_depth_supervision_adds_the_bevdet_depth_loss_on_lidar_targets(world):
     assert bins.shape == (1, 6, 4, 12) and 0.2 < float((bins >= 0).float().mean()) <= 1.0
     ref = occupancy_loss(out["logits"], batch["semantics"], select_mask(batch, "camera")) + 0.05 * depth_loss(out["depth"], bins)
     assert loss.item() == pytest.approx(ref.item(), rel=1e-5)
+
+
+def test_depth_oracle_student_lifts_with_the_lidar_bins_in_training_and_evaluation(world):
+    """A ``[student] depth_oracle`` student gets the keyframe LiDAR's bins at its lift's feature pixels
+    from every engine path (the module's forward, ``predict_logits``), and they change its output."""
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.engine.module import depth_targets, predict_logits, student_inputs
+    from radocc.engine.run import data_config
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, depth_oracle=True),
+                              train=dataclasses.replace(cfg.train, lambda_depth=0.05))
+    batch = collate([OccDataset(str(world / "index.json"), "train", data_config(cfg, "baseline", False))[0]])
+    torch.manual_seed(0)
+    m = OccupancyModule(cfg, "baseline")
+    inp = student_inputs(m.model, batch)
+    assert torch.equal(inp["depth_bins"], depth_targets(batch, cfg.student, (2, 6)))  # 32 x 88 at stride 16
+    assert 0.2 < float((inp["depth_bins"] >= 0).float().mean()) < 1.0
+    assert torch.isfinite(m.training_step(batch, 0))
+    m.eval()
+    z = predict_logits(m.model, "baseline", batch)
+    with torch.no_grad():
+        assert torch.equal(z, m(batch)["logits"])
+        no_oracle = m.model(**{**inp, "depth_bins": torch.full_like(inp["depth_bins"], -1)})["logits"]
+    assert (z - no_oracle).abs().max() > 1e-4
 
 
 def test_voxel_lovasz_is_one_minus_iou_on_hard_predictions_and_joins_the_lss_loss(world):

@@ -158,7 +158,8 @@ def test_configs_refuse_unknown_and_mistyped_fields(tmp_path):
 
 
 @pytest.mark.parametrize("lift_upsample,neck_stride,lift", [(1, 16, {}), (2, 16, {}), (1, 8, {}),
-                                                            (1, 8, {"depth_blocks": 1, "lift_evidence": True})])
+                                                            (1, 8, {"depth_blocks": 1, "lift_evidence": True}),
+                                                            (1, 8, {"depth_blocks": 1, "depth_aspp": True})])
 def test_onnx_and_pt2_exports_equal_pytorch_without_deprecation_warnings(tmp_path, lift_upsample, neck_stride, lift):
     import warnings
 
@@ -302,3 +303,80 @@ def test_lift_evidence_pools_ends_passes_and_hidden_points_per_voxel():
     vol, _ = view(f, args["K"], args["cam2ego"], args["img_aug"], args["bda"], (64, 96))
     vol[:, c:].sum().backward()  # the evidence alone reaches the depth logits (the features were cut out)
     assert view.net.bias.grad[: len(view.depths)].abs().sum() > 0
+
+
+def test_depth_oracle_lifts_with_the_given_bin_and_the_predicted_depth_elsewhere():
+    """Where ``depth_bins`` gives a bin the frustum points carry the context features at that bin alone;
+    at -1 pixels they are the plain lift's; the returned depth is the predicted one either way."""
+    cfg = _small("tiny", depth_blocks=1)
+    view = CameraStudent(cfg).eval().view
+    f = torch.randn(2, cfg.student.neck_channels, 4, 6)
+    bins = torch.full((2, 4, 6), -1, dtype=torch.int64)
+    bins[0, 1, 2], bins[1, 3, 5] = 7, 40
+    with torch.no_grad():
+        depth, plain = view.lift(f)
+        depth_o, lifted = view.lift(f, bins)
+        ctx = view.net(f)[:, len(view.depths):]  # (M, C, h, w)
+    assert torch.equal(depth_o, depth)
+    given = bins >= 0
+    assert torch.equal(lifted[~given.unsqueeze(1).expand(-1, len(view.depths), -1, -1)],
+                       plain[~given.unsqueeze(1).expand(-1, len(view.depths), -1, -1)])
+    for m, y, x, k in ((0, 1, 2, 7), (1, 3, 5, 40)):
+        want = torch.zeros(len(view.depths), ctx.shape[1])
+        want[k] = ctx[m, :, y, x]
+        assert torch.allclose(lifted[m, :, y, x], want)
+
+
+def test_depth_oracle_student_requires_bins_and_others_refuse_them(tmp_path):
+    from radocc.models import build_student
+    from radocc.models.export import export_student
+
+    cfg = _small("tiny")
+    ocfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, depth_oracle=True))
+    st, plain = CameraStudent(ocfg).eval(), CameraStudent(cfg).eval()
+    args = _inputs()
+    h, w = st.lift_shape((64, 96))
+    bins = torch.full((1, 6, h, w), -1, dtype=torch.int64)
+    with pytest.raises(ValueError, match="depth_oracle"):
+        st(**args)
+    with pytest.raises(ValueError, match="depth_oracle"):
+        plain(**args, depth_bins=bins)
+    with pytest.raises(ValueError, match="shape"):
+        st(**args, depth_bins=bins[..., :-1])
+    plain.load_state_dict(st.state_dict())
+    with torch.no_grad():  # no bin given: the oracle student is the plain one
+        assert torch.allclose(st(**args, depth_bins=bins)["logits"], plain(**args)["logits"])
+        FusionTeacher(ocfg).eval()([_points()], **args)  # the teacher's camera branch is not an oracle
+    with pytest.raises(ValueError, match="not exported"):
+        K, T = nuscenes_rig(64, 96)
+        export_student(st, K, T, tmp_path / "x.onnx")
+    tcfg = dataclasses.replace(ocfg, student=dataclasses.replace(ocfg.student, kind="tpv"))
+    with pytest.raises(ValueError, match="TPV"):
+        build_student(tcfg)
+    assert not (tmp_path / "x.onnx").exists()
+
+
+def test_depth_aspp_ends_the_depth_branch_starts_as_without_it_and_trains():
+    """``depth_aspp``: torchvision's ASPP (dilations 1 / 3 / 6 and image pooling) before the branch's last layer,
+    which starts at zero, so the student starts as the one without it; its parameters get gradients once
+    the last layer is trained; refused without depth blocks."""
+    from torchvision.models.segmentation.deeplabv3 import ASPP
+
+    cfg = _small("tiny", depth_blocks=1, neck_stride=8)
+    acfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, depth_aspp=True))
+    torch.manual_seed(0)
+    plain = CameraStudent(cfg).eval()
+    st = CameraStudent(acfg).eval()
+    assert isinstance(st.view.depth_branch[-2], ASPP)
+    assert [m.dilation for m in st.view.depth_branch[-2].modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size == (3, 3)] == [(1, 1), (3, 3), (6, 6)]
+    st.load_state_dict(plain.state_dict(), strict=False)
+    args = _inputs()
+    with torch.no_grad():
+        assert torch.allclose(st(**args)["logits"], plain(**args)["logits"], atol=1e-6)
+    st.train()
+    torch.nn.init.normal_(st.view.depth_branch[-1].weight, std=0.1)
+    st(**_inputs(b=2))["depth"].square().sum().backward()
+    dead = [n for n, p in st.view.depth_branch[-2].named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert dead == []
+    with pytest.raises(ValueError, match="depth_blocks >= 1"):
+        CameraStudent(dataclasses.replace(acfg, student=dataclasses.replace(acfg.student, depth_blocks=0)))

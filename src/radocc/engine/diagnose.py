@@ -160,7 +160,7 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
     import torch.nn.functional as F
 
     from radocc.data.dataset import OccDataset, collate
-    from radocc.engine.module import (camera_inputs, occupancy_loss, predict_logits, prob_kd_term, rendered_distillation,
+    from radocc.engine.module import (occupancy_loss, predict_logits, prob_kd_term, rendered_distillation, student_inputs,
                                       rendered_losses, select_mask)
     from radocc.engine.run import build_model, data_config, load_checkpoint
 
@@ -186,11 +186,11 @@ def loss_balance(student: str, teacher: str, index: str, train_overrides: dict |
             tz = predict_logits(tmodel, "teacher", batch)
         if through == "params":
             params = [q for q in smodel.parameters() if q.requires_grad]
-            z = smodel(**camera_inputs(batch))["logits"]
+            z = smodel(**student_inputs(smodel, batch))["logits"]
             z0 = z.detach()
         else:
             with torch.no_grad():
-                z0 = smodel(**camera_inputs(batch))["logits"]
+                z0 = smodel(**student_inputs(smodel, batch))["logits"]
             z = z0.detach().requires_grad_()
             params = [z]
 
@@ -383,7 +383,7 @@ def lift_depth(ckpts: dict[str, str], index: str, split: str = "train", max_samp
     adds a row ``"NAME / CLASS"`` per lidarseg class: the pixels whose nearest lidarseg point in the
     feature pixel's patch has that class (samples without lidarseg labels add none)."""
     from radocc.data.dataset import OccDataset, collate
-    from radocc.engine.module import camera_inputs, depth_targets
+    from radocc.engine.module import depth_targets, student_inputs
     from radocc.engine.run import build_model, data_config, load_checkpoint
 
     out = {}
@@ -398,7 +398,7 @@ def lift_depth(ckpts: dict[str, str], index: str, split: str = "train", max_samp
         for i in spread(len(ds), max_samples):
             b = collate([ds[i]])
             with torch.no_grad():
-                d = model(**camera_inputs(b))["depth"]  # (1, N, D, h, w)
+                d = model(**student_inputs(model, b))["depth"]  # (1, N, D, h, w)
             probs.append(d.movedim(2, -1).reshape(-1, d.shape[2]))
             bins.append(depth_targets(b, cfg.student, tuple(d.shape[-2:])).reshape(-1))
             if by_class:

@@ -26,6 +26,16 @@ def camera_inputs(batch: dict) -> dict:
     return out
 
 
+def student_inputs(model: torch.nn.Module, batch: dict) -> dict:
+    """What a student's forward takes from a batch: :func:`camera_inputs`, plus the keyframe LiDAR's
+    depth bins at the lift's feature pixels for a ``[student] depth_oracle`` student (a diagnostic)."""
+    out = camera_inputs(batch)
+    if getattr(model, "depth_oracle", False):
+        with torch.no_grad():
+            out["depth_bins"] = depth_targets(batch, model.cfg.student, model.lift_shape(tuple(batch["images"].shape[-2:])))
+    return out
+
+
 def float32_outputs(out: dict) -> dict:
     """A model's outputs with every floating tensor (and list of them) as float32: what a forward under
     bfloat16 autocast returns, made ready for losses computed in float32; float32 tensors pass as they are."""
@@ -233,7 +243,7 @@ class OccupancyModule(L.LightningModule):
             return self.model(batch["points"], **camera_inputs(batch))
         if self.cfg.train.lambda_lovasz > 0 and self.cfg.student.kind == "tpv":  # it decodes the lidarseg points too
             return self.model(**camera_inputs(batch), points=batch["lidarseg_points"])
-        return self.model(**camera_inputs(batch))
+        return self.model(**student_inputs(self.model, batch))
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         # both forwards under the precision plugin's autocast (bfloat16 for "bf16-mixed"), the losses and the
@@ -413,7 +423,7 @@ def b_size(batch: dict) -> int:
 def predict_logits(model: torch.nn.Module, stage: str, batch: dict) -> Tensor:
     """(B, C+1, X, Y, Z) logits of a teacher (stage "teacher") or a student."""
     with torch.no_grad():
-        out = model(batch["points"], **camera_inputs(batch)) if stage == "teacher" else model(**camera_inputs(batch))
+        out = model(batch["points"], **camera_inputs(batch)) if stage == "teacher" else model(**student_inputs(model, batch))
     return out["logits"]
 
 

@@ -65,12 +65,22 @@ class StudentConfig:
     the lift's depth logits (0 = the lift's 1x1 convolution alone). BEVDet's DepthNet gives depth its
     own deeper branch, since a 1x1 convolution sees one feature pixel; the branch's last layer starts
     at zero, so a student starts as without it."""
+    depth_aspp: bool = False
+    """The depth branch ends with an ASPP (torchvision's DeepLabV3 module: 3x3 convolutions at dilations 1, 3
+    and 6 beside an image-pooling branch, projected back to the neck's channels) before its last layer, as
+    BEVDepth's DepthNet has: image-wide context for the depth of a pixel whose own patch does not show it
+    (a wall's depth is where it meets the ground). Needs ``depth_blocks`` >= 1."""
     lift_evidence: bool = False
     """The LSS lift also pools each frustum point's depth evidence into the volume (3 more channels, as
     ``log1p`` of their sums): the probability that its ray ends there, passes it (free space) or ended
     before it (hidden). Not in BEVDet or the paper; the study student paints free space in front of
     surfaces along the camera rays (docs/results.md), which the p(d)-weighted features cannot tell
     from a surface the ray is unsure of. Measured there (sixteenth part, 3 seeds): no gain, -0.25 mIoU."""
+    depth_oracle: bool = False
+    """A diagnostic, not a model: the lift uses the keyframe LiDAR's depth bin (one-hot) at every feature
+    pixel a LiDAR point falls in (the nearest one), and its own depth distribution elsewhere, in training
+    and evaluation; the student then takes the LiDAR points beside the images. It measures how much of
+    the camera student's gap is where it places depth. Such a student cannot be exported."""
     context_channels: int = 64
     """Channels of the lifted volume."""
     history: int = 0

@@ -92,6 +92,10 @@ def export_student(student, K: Tensor, cam2ego: Tensor, out: str | Path, fmt: st
     out.parent.mkdir(parents=True, exist_ok=True)
     from radocc.models.tpv import TPVStudent
 
+    if getattr(student, "depth_oracle", False):
+        raise ValueError("a [student] depth_oracle student takes LiDAR depth beside the images: it is a diagnostic "
+                         "and is not exported")
+
     model = (DeployedTPVStudent if isinstance(student, TPVStudent) else DeployedStudent)(student, K, cam2ego).eval()
     h, w = student.image_size
     example = torch.randn(1, K.shape[0], 3, h, w)

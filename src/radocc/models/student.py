@@ -36,16 +36,22 @@ class LSSViewTransform(nn.Module):
     """
 
     def __init__(self, in_channels: int, context_channels: int, depths: Tensor, grid: VoxelGrid,
-                 depth_blocks: int = 0, evidence: bool = False) -> None:
+                 depth_blocks: int = 0, evidence: bool = False, aspp: bool = False) -> None:
         super().__init__()
         self.register_buffer("depths", depths, persistent=False)
         self.net = nn.Conv2d(in_channels, len(depths) + context_channels, 1)
         self.depth_branch = None
+        if aspp and depth_blocks < 1:
+            raise ValueError("[student] depth_aspp ends the depth branch: set depth_blocks >= 1")
         if depth_blocks > 0:
             layers = []
             for _ in range(depth_blocks):
                 layers += [nn.Conv2d(in_channels, in_channels, 3, padding=1, bias=False), nn.BatchNorm2d(in_channels),
                            nn.ReLU(inplace=True)]
+            if aspp:
+                from torchvision.models.segmentation.deeplabv3 import ASPP
+
+                layers.append(ASPP(in_channels, [1, 3, 6], in_channels))
             last = nn.Conv2d(in_channels, len(depths), 1)
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
@@ -53,18 +59,26 @@ class LSSViewTransform(nn.Module):
         self.c, self.grid, self.evidence = context_channels, grid, evidence
         self.out_channels = context_channels + (3 if evidence else 0)
 
-    def lift(self, f: Tensor) -> tuple[Tensor, Tensor]:
+    def lift(self, f: Tensor, depth_bins: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Features (M, C_in, h, w) -> depth probabilities (M, D, h, w) and the frustum points' values
-        (M, D, h, w, out_channels), before pooling (the export path pools them its own way)."""
+        (M, D, h, w, out_channels), before pooling (the export path pools them its own way).
+
+        ``depth_bins`` (M, h, w) int64 (-1 = none), the depth oracle's: where a bin is given, the features
+        are lifted with its one-hot distribution instead of the predicted one. The returned depth
+        probabilities stay the predicted ones (what the depth loss supervises)."""
         x = self.net(f)
         d = len(self.depths)
         logits = x[:, :d]
         if self.depth_branch is not None:
             logits = logits + self.depth_branch(f)
         depth = logits.softmax(1)
-        lifted = depth[:, None] * x[:, d:, None]  # (M, C, D, h, w)
+        used = depth
+        if depth_bins is not None:
+            onehot = nn.functional.one_hot(depth_bins.clamp(min=0), d).movedim(-1, 1).to(depth.dtype)
+            used = torch.where((depth_bins >= 0)[:, None], onehot, depth)
+        lifted = used[:, None] * x[:, d:, None]  # (M, C, D, h, w)
         if self.evidence:
-            lifted = torch.cat([lifted, depth_evidence(depth)], 1)
+            lifted = torch.cat([lifted, depth_evidence(used)], 1)
         return depth, lifted.permute(0, 2, 3, 4, 1)
 
     def finish(self, vol: Tensor) -> Tensor:
@@ -75,10 +89,13 @@ class LSSViewTransform(nn.Module):
         return torch.cat([vol[:, : self.c], torch.log1p(vol[:, self.c :])], 1)
 
     def forward(self, feats: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor,
-                image_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
-        """feats (B, N, C, h, w) -> volume (B, out_channels, X, Y, Z) and depth probabilities (B, N, D, h, w)."""
+                image_hw: tuple[int, int], depth_bins: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """feats (B, N, C, h, w) -> volume (B, out_channels, X, Y, Z) and depth probabilities (B, N, D, h, w);
+        ``depth_bins`` (B, N, h, w): see :meth:`lift`."""
         b, n, c, h, w = feats.shape
-        depth, lifted = self.lift(feats.flatten(0, 1))
+        if depth_bins is not None and tuple(depth_bins.shape) != (b, n, h, w):
+            raise ValueError(f"depth_bins has shape {tuple(depth_bins.shape)}, the lift's feature map {(b, n, h, w)}")
+        depth, lifted = self.lift(feats.flatten(0, 1), None if depth_bins is None else depth_bins.flatten(0, 1))
         lifted = lifted.view(b, n, len(self.depths), h, w, self.out_channels)
         with torch.no_grad():
             pts = frustum_points(K, cam2ego, img_aug, bda, (h, w), image_hw, self.depths)
@@ -114,8 +131,9 @@ class CameraStudent(nn.Module):
         depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
         if s.depth_blocks < 0:
             raise ValueError(f"[student] depth_blocks must be >= 0, got {s.depth_blocks}")
-        self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid, s.depth_blocks, s.lift_evidence)
-        self.history = s.history
+        self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid, s.depth_blocks,
+                                    s.lift_evidence, s.depth_aspp)
+        self.history, self.depth_oracle = s.history, s.depth_oracle
         if s.lift_upsample < 1:
             raise ValueError(f"[student] lift_upsample must be >= 1, got {s.lift_upsample}")
         self.lift_upsample = s.lift_upsample
@@ -125,19 +143,29 @@ class CameraStudent(nn.Module):
         self.decoder = build_decoder(s.decoder, c, s.decoder_channels, s.decoder_blocks, s.num_classes, self.grid.shape[2])
         self.feature_channels = c
 
-    def encode(self, images: Tensor, K, cam2ego, img_aug, bda) -> tuple[Tensor, Tensor]:
+    def encode(self, images: Tensor, K, cam2ego, img_aug, bda, depth_bins: Tensor | None = None) -> tuple[Tensor, Tensor]:
         b, n = images.shape[:2]
         f = self.neck(*self.backbone(images.flatten(0, 1)))
         if self.lift_upsample > 1:
             f = nn.functional.interpolate(f, scale_factor=self.lift_upsample, mode="bilinear", align_corners=False)
         f = f.view(b, n, *f.shape[1:])
-        return self.view(f, K, cam2ego, img_aug, bda, tuple(images.shape[-2:]))
+        return self.view(f, K, cam2ego, img_aug, bda, tuple(images.shape[-2:]), depth_bins)
+
+    def lift_shape(self, image_hw: tuple[int, int]) -> tuple[int, int]:
+        """(h, w) of the feature map the lift casts its rays from, for (H, W) input images."""
+        return lift_feature_shape(tuple(image_hw), self.lift_upsample, self.feature_stride)
 
     def forward(self, images: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor,
-                history_images: Tensor | None = None, history_poses: Tensor | None = None) -> dict[str, Tensor]:
+                history_images: Tensor | None = None, history_poses: Tensor | None = None,
+                depth_bins: Tensor | None = None) -> dict[str, Tensor]:
         """images (B, N, 3, H, W); K (B, N, 3, 3); cam2ego (B, N, 4, 4); img_aug (B, N, 3, 3);
-        bda (B, 4, 4); history_images (B, k, N, 3, H, W); history_poses (B, k, 4, 4) history -> current."""
-        vol, depth = self.encode(images, K, cam2ego, img_aug, bda)
+        bda (B, 4, 4); history_images (B, k, N, 3, H, W); history_poses (B, k, 4, 4) history -> current;
+        depth_bins (B, N, h, w) int64, the LiDAR depth bins of ``[student] depth_oracle`` (required
+        there, refused otherwise; the history frames keep their predicted depth)."""
+        if self.depth_oracle != (depth_bins is not None):
+            raise ValueError("[student] depth_oracle students take depth_bins (the LiDAR's, "
+                             "radocc.engine.module.depth_targets) and other students none")
+        vol, depth = self.encode(images, K, cam2ego, img_aug, bda, depth_bins)
         if self.history:
             if history_images is None or history_poses is None:
                 raise ValueError(f"this student fuses {self.history} history frames: pass history_images and history_poses")

@@ -3,6 +3,8 @@ voxel grid, a SECOND-style 3D encoder with a SECOND-FPN (two scales, upsampled a
 concatenation with the camera volume and a fully convolutional fusion, the same decoder."""
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 import torch.nn as nn
 from torch import Tensor
@@ -67,8 +69,10 @@ class FusionTeacher(nn.Module):
         self.lidar = SecondEncoder(4, t.lidar_channels)
         cin = self.lidar.out_channels
         if t.use_camera:
-            # the camera branch trains every stage: [student] frozen_stages is the student's alone
-            self.camera = CameraStudent(cfg, frozen=False)
+            # the camera branch trains every stage: [student] frozen_stages is the student's alone, and so is
+            # the depth_oracle diagnostic
+            cam_cfg = dataclasses.replace(cfg, student=dataclasses.replace(s, depth_oracle=False))
+            self.camera = CameraStudent(cam_cfg, frozen=False)
             self.camera.decoder = nn.Identity()  # only its volume features are used
             cin += self.camera.feature_channels
         self.fusion = nn.Sequential(conv3d_block(cin, t.fusion_channels), conv3d_block(t.fusion_channels, t.fusion_channels))
