@@ -69,7 +69,8 @@ class StudentConfig:
     """The depth branch ends with an ASPP (torchvision's DeepLabV3 module: 3x3 convolutions at dilations 1, 3
     and 6 beside an image-pooling branch, projected back to the neck's channels) before its last layer, as
     BEVDepth's DepthNet has: image-wide context for the depth of a pixel whose own patch does not show it
-    (a wall's depth is where it meets the ground). Needs ``depth_blocks`` >= 1."""
+    (a wall's depth is where it meets the ground). Needs ``depth_blocks`` >= 1. Measured in the study regime
+    (docs/results.md, seventeenth part, 3 seeds): +0.84 mIoU paired, car +4, manmade unchanged, 1.10x the step."""
     lift_evidence: bool = False
     """The LSS lift also pools each frustum point's depth evidence into the volume (3 more channels, as
     ``log1p`` of their sums): the probability that its ray ends there, passes it (free space) or ended
@@ -80,7 +81,8 @@ class StudentConfig:
     """A diagnostic, not a model: the lift uses the keyframe LiDAR's depth bin (one-hot) at every feature
     pixel a LiDAR point falls in (the nearest one), and its own depth distribution elsewhere, in training
     and evaluation; the student then takes the LiDAR points beside the images. It measures how much of
-    the camera student's gap is where it places depth. Such a student cannot be exported."""
+    the camera student's gap is where it places depth. Such a student cannot be exported. Measured in the study
+    regime (docs/results.md, seventeenth part, 3 seeds): 29.43 mIoU against the baseline's 22.29, manmade 50 against 21."""
     context_channels: int = 64
     """Channels of the lifted volume."""
     history: int = 0
