@@ -349,11 +349,11 @@ def test_depth_oracle_student_requires_bins_and_others_refuse_them(tmp_path):
         FusionTeacher(ocfg).eval()([_points()], **args)  # the teacher's camera branch is not an oracle
     with pytest.raises(ValueError, match="not exported"):
         K, T = nuscenes_rig(64, 96)
-        export_student(st, K, T, tmp_path / "x.onnx")
+        export_student(st, K, T, tmp_path / "sub" / "x.onnx")
     tcfg = dataclasses.replace(ocfg, student=dataclasses.replace(ocfg.student, kind="tpv"))
     with pytest.raises(ValueError, match="TPV"):
         build_student(tcfg)
-    assert not (tmp_path / "x.onnx").exists()
+    assert not (tmp_path / "sub").exists()  # nothing written on refusal
 
 
 def test_depth_aspp_ends_the_depth_branch_starts_as_without_it_and_trains():

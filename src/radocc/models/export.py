@@ -86,15 +86,14 @@ def export_student(student, K: Tensor, cam2ego: Tensor, out: str | Path, fmt: st
             K (N, 3, 3), cam2ego (N, 4, 4): the rig.
         out: the file to write. Returns its path.
     """
+    if getattr(student, "depth_oracle", False):
+        raise ValueError("a [student] depth_oracle student takes LiDAR depth beside the images: it is a diagnostic "
+                         "and is not exported")
     if fmt not in ("onnx", "pt2"):
         raise ValueError(f"format must be 'onnx' or 'pt2', got {fmt!r}")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     from radocc.models.tpv import TPVStudent
-
-    if getattr(student, "depth_oracle", False):
-        raise ValueError("a [student] depth_oracle student takes LiDAR depth beside the images: it is a diagnostic "
-                         "and is not exported")
 
     model = (DeployedTPVStudent if isinstance(student, TPVStudent) else DeployedStudent)(student, K, cam2ego).eval()
     h, w = student.image_size
