@@ -11,8 +11,6 @@ def build_student(cfg: ModelConfig):
     """The camera-only student of ``[student] kind``: ``CameraStudent`` (lss) or ``TPVStudent`` (tpv)."""
     if cfg.student.kind not in STUDENT_KINDS:
         raise ValueError(f"[student] kind must be one of {STUDENT_KINDS}, got {cfg.student.kind!r}")
-    if cfg.student.kind == "tpv" and cfg.student.depth_oracle:
-        raise ValueError("[student] depth_oracle replaces the LSS lift's depth; the TPV student has none")
     return TPVStudent(cfg) if cfg.student.kind == "tpv" else CameraStudent(cfg)
 
 

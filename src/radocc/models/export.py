@@ -15,7 +15,7 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
-from radocc.models.student import CameraStudent, lift_feature_shape
+from radocc.models.student import CameraStudent
 from radocc.ops.voxel_pool import frustum_points, voxel_pool_index
 
 
@@ -31,7 +31,7 @@ class DeployedStudent(nn.Module):
         n = K.shape[0]
         h, w = student.image_size
         img_aug = torch.eye(3).expand(n, 3, 3) if img_aug is None else img_aug
-        fh, fw = lift_feature_shape((h, w), student.lift_upsample, student.feature_stride)
+        fh, fw = student.lift_shape((h, w))
         with torch.no_grad():
             pts = frustum_points(K[None], cam2ego[None], img_aug[None], torch.eye(4)[None], (fh, fw), (h, w), student.view.depths)
             index, inside = voxel_pool_index(pts, student.grid)

@@ -57,6 +57,8 @@ class TPVStudent(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         s, t = cfg.student, cfg.tpv
+        if s.depth_oracle:
+            raise ValueError("[student] depth_oracle replaces the LSS lift's depth; the TPV student has none")
         self.cfg, self.grid = cfg, cfg.grid.build()
         X, Y, Z = self.grid.shape
         if X % t.downsample or Y % t.downsample:
