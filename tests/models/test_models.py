@@ -380,3 +380,48 @@ def test_depth_aspp_ends_the_depth_branch_starts_as_without_it_and_trains():
     assert dead == []
     with pytest.raises(ValueError, match="depth_blocks >= 1"):
         CameraStudent(dataclasses.replace(acfg, student=dataclasses.replace(acfg.student, depth_blocks=0)))
+
+
+def test_stereo_lift_starts_as_without_it_trains_and_refuses_what_it_cannot_do(tmp_path):
+    """``[student] stereo``: the plane-sweep branch's last layer starts at zero, so the student starts as
+    the one without it (given the previous keyframe); once it is not zero, the cost against the previous
+    frame changes the depth and the matching convolution gets gradients (through both frames' features,
+    the previous frame's backbone without them). It takes one previous keyframe and fuses no volume of it;
+    with ``history`` > 0, without the frame, as a TPV student or exported, it is refused."""
+    from radocc.engine.run import data_config
+    from radocc.models import build_student
+    from radocc.models.export import export_student
+
+    cfg = _small("tiny", neck_stride=8)
+    scfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, stereo=True))
+    assert scfg.student.history_frames == 1 and cfg.student.history_frames == 0
+    assert data_config(scfg, "baseline", False).history == 1
+    torch.manual_seed(0)
+    plain, st = CameraStudent(cfg).eval(), CameraStudent(scfg).eval()
+    st.load_state_dict(plain.state_dict(), strict=False)
+    args = _inputs(history=1)
+    with torch.no_grad():
+        assert torch.allclose(st(**args)["logits"], plain(**args)["logits"], atol=1e-6)
+    torch.nn.init.normal_(st.view.stereo_branch[-1].weight, std=0.1)
+    moved = dict(args, history_poses=torch.eye(4).expand(1, 1, 4, 4).clone())
+    moved["history_poses"][0, 0, 0, 3] = -2.0
+    with torch.no_grad():
+        assert not torch.allclose(st(**args)["depth"], st(**moved)["depth"])
+    st.train()
+    st(**moved)["depth"].square().sum().backward()
+    dead = [n for n, p in st.view.named_parameters()
+            if (n.startswith("match") or n.startswith("stereo_branch")) and (p.grad is None or p.grad.abs().sum() == 0)]
+    assert dead == []
+    with pytest.raises(ValueError, match="history frame"):
+        st(**_inputs())
+    with pytest.raises(ValueError, match="not supported"):
+        CameraStudent(dataclasses.replace(scfg, student=dataclasses.replace(scfg.student, history=1)))
+    with torch.no_grad():  # the teacher's camera branch has no stereo lift and ignores the frame
+        out = FusionTeacher(scfg).eval()([_points()], **args)
+    assert out["logits"].shape[1] == 18
+    with pytest.raises(ValueError, match="TPV"):
+        build_student(dataclasses.replace(scfg, student=dataclasses.replace(scfg.student, kind="tpv")))
+    with pytest.raises(ValueError, match="stereo = false"):
+        K, T = nuscenes_rig(64, 96)
+        export_student(st, K, T, tmp_path / "sub" / "x.onnx")
+    assert not (tmp_path / "sub").exists()

@@ -20,7 +20,7 @@ def _inputs(config: str, threads: int | None):
     cfg = load_config(config)
     h, w = cfg.student.image_size
     K, T = nuscenes_rig(h, w)
-    k = cfg.student.history
+    k = cfg.student.history_frames
     inp = dict(images=torch.randn(1, 6, 3, h, w), K=K[None], cam2ego=T[None], img_aug=torch.eye(3).expand(1, 6, 3, 3).clone(),
                bda=torch.eye(4)[None])
     if k:

@@ -20,7 +20,7 @@ COLUMNS = ("others", "barrier", "bicycle", "bus", "car", "construction_vehicle",
 
 
 def data_config(cfg: ModelConfig, stage: str, segments: bool) -> DataConfig:
-    return DataConfig(grid=cfg.grid.build(), input_size=tuple(cfg.student.image_size), history=cfg.student.history,
+    return DataConfig(grid=cfg.grid.build(), input_size=tuple(cfg.student.image_size), history=cfg.student.history_frames,
                       lidar=True, segments=cfg.train.segments if segments else None)
 
 

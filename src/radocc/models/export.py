@@ -25,8 +25,8 @@ class DeployedStudent(nn.Module):
     def __init__(self, student: CameraStudent, K: Tensor, cam2ego: Tensor, img_aug: Tensor | None = None) -> None:
         """K (N, 3, 3), cam2ego (N, 4, 4), img_aug (N, 3, 3) of the deployed rig (batch 1)."""
         super().__init__()
-        if student.history:
-            raise ValueError("export supports students without history frames (history = 0)")
+        if student.history or getattr(student, "stereo", False):
+            raise ValueError("export supports students without history frames (history = 0, stereo = false)")
         self.s = student.eval()
         n = K.shape[0]
         h, w = student.image_size
@@ -47,10 +47,7 @@ class DeployedStudent(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         s = self.s
-        f = s.neck(*s.backbone(images.flatten(0, 1)))
-        if s.lift_upsample > 1:
-            f = torch.nn.functional.interpolate(f, scale_factor=s.lift_upsample, mode="bilinear", align_corners=False)
-        _, lifted = s.view.lift(f)
+        _, lifted = s.view.lift(s.features(images).flatten(0, 1))
         c = s.view.out_channels
         pts = lifted.reshape(-1, c)[self.order].double()  # (M, C), sorted by voxel (batch 1)
         cs = torch.cat([pts.new_zeros(1, c), torch.cumsum(pts, 0)], 0)
@@ -91,11 +88,12 @@ def export_student(student, K: Tensor, cam2ego: Tensor, out: str | Path, fmt: st
                          "and is not exported")
     if fmt not in ("onnx", "pt2"):
         raise ValueError(f"format must be 'onnx' or 'pt2', got {fmt!r}")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     from radocc.models.tpv import TPVStudent
 
+    # built before anything is written: a student it cannot deploy is refused there
     model = (DeployedTPVStudent if isinstance(student, TPVStudent) else DeployedStudent)(student, K, cam2ego).eval()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     h, w = student.image_size
     example = torch.randn(1, K.shape[0], 3, h, w)
     with torch.no_grad():

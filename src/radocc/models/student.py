@@ -9,6 +9,7 @@ from torch import Tensor
 from radocc.models.config import ModelConfig
 from radocc.models.layers import FPNNeck, ImageBackbone, build_decoder, conv3d_block
 from radocc.ops import VoxelGrid
+from radocc.ops.stereo import plane_sweep_cost, plane_sweep_grid
 from radocc.ops.voxel_pool import frustum_points, voxel_pool, voxel_pool_index, warp_volume
 
 
@@ -33,10 +34,14 @@ class LSSViewTransform(nn.Module):
     pooled like the features and then taken as ``log1p`` of the sums: per voxel, how much of the
     rays through it end there, pass it and are hidden by then. The p(d)-weighted features alone leave
     a weak voxel ambiguous (free space in front of a surface, or a place no ray reaches).
+
+    With ``stereo=True`` the depth logits also take a branch on the plane-sweep cost against the previous
+    keyframe's features (:mod:`radocc.ops.stereo`), concatenated with the features; ``forward`` then needs
+    ``prev_feats`` and ``cur_from_prev``.
     """
 
     def __init__(self, in_channels: int, context_channels: int, depths: Tensor, grid: VoxelGrid,
-                 depth_blocks: int = 0, evidence: bool = False, aspp: bool = False) -> None:
+                 depth_blocks: int = 0, evidence: bool = False, aspp: bool = False, stereo: bool = False) -> None:
         super().__init__()
         self.register_buffer("depths", depths, persistent=False)
         self.net = nn.Conv2d(in_channels, len(depths) + context_channels, 1)
@@ -56,21 +61,38 @@ class LSSViewTransform(nn.Module):
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
             self.depth_branch = nn.Sequential(*layers, last)
+        self.match = self.stereo_branch = None
+        if stereo:
+            d, cm = len(depths), max(1, in_channels // 2)
+            self.match = nn.Conv2d(in_channels, cm, 1)
+            last = nn.Conv2d(in_channels, d, 1)
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
+            self.stereo_branch = nn.Sequential(nn.Conv2d(d + in_channels, in_channels, 3, padding=1, bias=False),
+                                               nn.BatchNorm2d(in_channels), nn.ReLU(inplace=True), last)
+        self.stereo = stereo
         self.c, self.grid, self.evidence = context_channels, grid, evidence
         self.out_channels = context_channels + (3 if evidence else 0)
 
-    def lift(self, f: Tensor, depth_bins: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def lift(self, f: Tensor, depth_bins: Tensor | None = None, cost: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Features (M, C_in, h, w) -> depth probabilities (M, D, h, w) and the frustum points' values
         (M, D, h, w, out_channels), before pooling (the export path pools them its own way).
 
         ``depth_bins`` (M, h, w) int64 (-1 = none), the depth oracle's: where a bin is given, the features
         are lifted with its one-hot distribution instead of the predicted one. The returned depth
-        probabilities stay the predicted ones (what the depth loss supervises)."""
+        probabilities stay the predicted ones (what the depth loss supervises).
+
+        ``cost`` (M, D, h, w), the stereo lift's plane-sweep cost (:func:`radocc.ops.stereo.plane_sweep_cost`):
+        required with ``stereo`` and refused without it."""
+        if self.stereo != (cost is not None):
+            raise ValueError("a stereo lift takes the plane-sweep cost and other lifts none")
         x = self.net(f)
         d = len(self.depths)
         logits = x[:, :d]
         if self.depth_branch is not None:
             logits = logits + self.depth_branch(f)
+        if cost is not None:
+            logits = logits + self.stereo_branch(torch.cat([cost.to(f.dtype), f], 1))
         depth = logits.softmax(1)
         used = depth
         if depth_bins is not None:
@@ -89,13 +111,25 @@ class LSSViewTransform(nn.Module):
         return torch.cat([vol[:, : self.c], torch.log1p(vol[:, self.c :])], 1)
 
     def forward(self, feats: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor,
-                image_hw: tuple[int, int], depth_bins: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                image_hw: tuple[int, int], depth_bins: Tensor | None = None, prev_feats: Tensor | None = None,
+                cur_from_prev: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """feats (B, N, C, h, w) -> volume (B, out_channels, X, Y, Z) and depth probabilities (B, N, D, h, w);
-        ``depth_bins`` (B, N, h, w): see :meth:`lift`."""
+        ``depth_bins`` (B, N, h, w): see :meth:`lift`; ``prev_feats`` (B, N, C, h, w) the previous keyframe's
+        features and ``cur_from_prev`` (B, 4, 4) its ego pose in the current ego frame: a stereo lift's."""
         b, n, c, h, w = feats.shape
         if depth_bins is not None and tuple(depth_bins.shape) != (b, n, h, w):
             raise ValueError(f"depth_bins has shape {tuple(depth_bins.shape)}, the lift's feature map {(b, n, h, w)}")
-        depth, lifted = self.lift(feats.flatten(0, 1), None if depth_bins is None else depth_bins.flatten(0, 1))
+        cost = None
+        if self.stereo:
+            if prev_feats is None or cur_from_prev is None:
+                raise ValueError("a stereo lift needs the previous keyframe's features and pose")
+            if prev_feats.shape != feats.shape:
+                raise ValueError(f"prev_feats has shape {tuple(prev_feats.shape)}, the features {tuple(feats.shape)}")
+            with torch.no_grad():
+                grid, valid = plane_sweep_grid(K, cam2ego, img_aug, bda, cur_from_prev, (h, w), image_hw, self.depths)
+            cost = plane_sweep_cost(self.match(feats.flatten(0, 1)), self.match(prev_feats.flatten(0, 1)),
+                                    grid.flatten(0, 1), valid.flatten(0, 1))
+        depth, lifted = self.lift(feats.flatten(0, 1), None if depth_bins is None else depth_bins.flatten(0, 1), cost)
         lifted = lifted.view(b, n, len(self.depths), h, w, self.out_channels)
         with torch.no_grad():
             pts = frustum_points(K, cam2ego, img_aug, bda, (h, w), image_hw, self.depths)
@@ -131,9 +165,12 @@ class CameraStudent(nn.Module):
         depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
         if s.depth_blocks < 0:
             raise ValueError(f"[student] depth_blocks must be >= 0, got {s.depth_blocks}")
+        if s.stereo and s.history:
+            raise ValueError("[student] stereo with history > 0 is not supported: the history frames would need "
+                             "their own previous keyframes")
         self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid, s.depth_blocks,
-                                    s.lift_evidence, s.depth_aspp)
-        self.history, self.depth_oracle = s.history, s.depth_oracle
+                                    s.lift_evidence, s.depth_aspp, s.stereo)
+        self.history, self.depth_oracle, self.stereo = s.history, s.depth_oracle, s.stereo
         if s.lift_upsample < 1:
             raise ValueError(f"[student] lift_upsample must be >= 1, got {s.lift_upsample}")
         self.lift_upsample = s.lift_upsample
@@ -143,13 +180,22 @@ class CameraStudent(nn.Module):
         self.decoder = build_decoder(s.decoder, c, s.decoder_channels, s.decoder_blocks, s.num_classes, self.grid.shape[2])
         self.feature_channels = c
 
-    def encode(self, images: Tensor, K, cam2ego, img_aug, bda, depth_bins: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def features(self, images: Tensor) -> Tensor:
+        """images (B, N, 3, H, W) -> the lift's features (B, N, C, h, w): backbone, neck, ``lift_upsample``."""
         b, n = images.shape[:2]
         f = self.neck(*self.backbone(images.flatten(0, 1)))
         if self.lift_upsample > 1:
             f = nn.functional.interpolate(f, scale_factor=self.lift_upsample, mode="bilinear", align_corners=False)
-        f = f.view(b, n, *f.shape[1:])
-        return self.view(f, K, cam2ego, img_aug, bda, tuple(images.shape[-2:]), depth_bins)
+        return f.view(b, n, *f.shape[1:])
+
+    def encode(self, images: Tensor, K, cam2ego, img_aug, bda, depth_bins: Tensor | None = None,
+               prev_images: Tensor | None = None, cur_from_prev: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        prev = None
+        if prev_images is not None:
+            with torch.no_grad():
+                prev = self.features(prev_images)
+        return self.view(self.features(images), K, cam2ego, img_aug, bda, tuple(images.shape[-2:]), depth_bins,
+                         prev, cur_from_prev)
 
     def lift_shape(self, image_hw: tuple[int, int]) -> tuple[int, int]:
         """(h, w) of the feature map the lift casts its rays from, for (H, W) input images."""
@@ -165,12 +211,17 @@ class CameraStudent(nn.Module):
         if self.depth_oracle != (depth_bins is not None):
             raise ValueError("[student] depth_oracle students take depth_bins (the LiDAR's, "
                              "radocc.engine.module.depth_targets) and other students none")
-        vol, depth = self.encode(images, K, cam2ego, img_aug, bda, depth_bins)
-        if self.history:
+        frames = self.cfg.student.history_frames
+        if frames:
             if history_images is None or history_poses is None:
-                raise ValueError(f"this student fuses {self.history} history frames: pass history_images and history_poses")
-            if history_images.shape[1] != self.history:
-                raise ValueError(f"history_images has {history_images.shape[1]} frames, the config says {self.history}")
+                raise ValueError(f"this student takes {frames} history frame(s): pass history_images and history_poses")
+            if history_images.shape[1] != frames:
+                raise ValueError(f"history_images has {history_images.shape[1]} frames, the config asks {frames}")
+        if self.stereo:
+            vol, depth = self.encode(images, K, cam2ego, img_aug, bda, depth_bins, history_images[:, 0], history_poses[:, 0])
+        else:
+            vol, depth = self.encode(images, K, cam2ego, img_aug, bda, depth_bins)
+        if self.history:
             vols = [vol]
             for j in range(self.history):
                 hv, _ = self.encode(history_images[:, j], K, cam2ego, img_aug, bda)
