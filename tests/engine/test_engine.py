@@ -461,6 +461,33 @@ def test_depth_oracle_student_lifts_with_the_lidar_bins_in_training_and_evaluati
     assert (z - no_oracle).abs().max() > 1e-4
 
 
+def test_stereo_student_reads_the_previous_keyframe_in_training_and_evaluation(world):
+    """A ``[student] stereo`` student's samples carry the previous keyframe (its images and its ego pose
+    in the current frame, the world's car having moved) though it fuses no history volume; the engine
+    passes them on in training and evaluation, and the matching uses them."""
+    from radocc.data.dataset import OccDataset, collate
+    from radocc.engine.module import predict_logits
+    from radocc.engine.run import data_config
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, stereo=True))
+    ds = OccDataset(str(world / "index.json"), "train", data_config(cfg, "baseline", False))
+    batch = collate([ds[1]])  # the first frame of a scene is its own previous frame
+    assert batch["history_images"].shape == (1, 1, 6, 3, 32, 88)
+    assert float(batch["history_poses"][0, 0, :3, 3].norm()) > 0.5
+    torch.manual_seed(0)
+    m = OccupancyModule(cfg, "baseline")
+    assert torch.isfinite(m.training_step(batch, 0))
+    torch.nn.init.normal_(m.model.view.stereo_branch[-1].weight, std=0.1)
+    m.eval()
+    z = predict_logits(m.model, "baseline", batch)
+    with torch.no_grad():
+        assert torch.equal(z, m(batch)["logits"])
+        moved = m(batch)["depth"]
+        still = m({**batch, "history_poses": torch.eye(4).expand(1, 1, 4, 4).clone()})["depth"]
+    assert (moved - still).abs().max() > 1e-3
+
+
 def test_voxel_lovasz_is_one_minus_iou_on_hard_predictions_and_joins_the_lss_loss(world):
     from radocc.data.dataset import OccDataset, collate
     from radocc.engine.module import occupancy_loss, select_mask, voxel_lovasz
