@@ -382,23 +382,26 @@ def test_depth_aspp_ends_the_depth_branch_starts_as_without_it_and_trains():
         CameraStudent(dataclasses.replace(acfg, student=dataclasses.replace(acfg.student, depth_blocks=0)))
 
 
-def test_stereo_lift_starts_as_without_it_trains_and_refuses_what_it_cannot_do(tmp_path):
+@pytest.mark.parametrize("features", ["neck", "c2"])
+def test_stereo_lift_starts_as_without_it_trains_and_refuses_what_it_cannot_do(tmp_path, features):
     """``[student] stereo``: the plane-sweep branch's last layer starts at zero, so the student starts as
     the one without it (given the previous keyframe); once it is not zero, the cost against the previous
     frame changes the depth and the matching convolution gets gradients (through both frames' features,
     the previous frame's backbone without them). It takes one previous keyframe and fuses no volume of it;
-    with ``history`` > 0, without the frame, as a TPV student or exported, it is refused."""
+    with ``history`` > 0, without the frame, as a TPV student or exported, it is refused. ``stereo_features =
+    "c2"`` matches the backbone's stride-4 C2 (here 16 x 24 against the lift's 8 x 12)."""
     from radocc.engine.run import data_config
     from radocc.models import build_student
     from radocc.models.export import export_student
 
     cfg = _small("tiny", neck_stride=8)
-    scfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, stereo=True))
+    scfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, stereo=True, stereo_features=features))
     assert scfg.student.history_frames == 1 and cfg.student.history_frames == 0
     assert data_config(scfg, "baseline", False).history == 1
     torch.manual_seed(0)
     plain, st = CameraStudent(cfg).eval(), CameraStudent(scfg).eval()
     st.load_state_dict(plain.state_dict(), strict=False)
+    assert st.view.match.in_channels == (64 if features == "c2" else 16)  # resnet18's layer1, or the neck
     args = _inputs(history=1)
     with torch.no_grad():
         assert torch.allclose(st(**args)["logits"], plain(**args)["logits"], atol=1e-6)

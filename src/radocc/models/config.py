@@ -92,6 +92,10 @@ class StudentConfig:
     it. The previous keyframe's images go through the backbone and neck without gradients. Reads the
     previous keyframe as ``history = 1`` does, but fuses no volume of it; ``history`` > 0 with it is not
     supported. Camera motion gives depth where one image does not (a textured wall beside the road)."""
+    stereo_features: str = "neck"
+    """What ``stereo`` matches: ``neck`` (the lift's own features, stride 8 or 16) or ``c2`` (a ResNet's
+    ``layer1`` output at stride 4, matched at its own resolution and the cost averaged over each lift pixel's
+    patch, as SOLOFusion matches at stride 4: finer disparities than the lift's pixels)."""
     context_channels: int = 64
     """Channels of the lifted volume."""
     history: int = 0

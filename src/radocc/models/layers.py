@@ -110,6 +110,8 @@ class ImageBackbone(nn.Module):
             ch = [m.conv3.out_channels if hasattr(m, "conv3") else m.conv2.out_channels
                   for m in (net.layer2[-1], net.layer3[-1], net.layer4[-1])]
             self.kind, self.out_channels = "resnet", ch if c3 else ch[1:]
+            last = net.layer1[-1]
+            self.c2_channels = last.conv3.out_channels if hasattr(last, "conv3") else last.conv2.out_channels
             stages = [nn.ModuleList([net.conv1, net.bn1]), net.layer1, net.layer2, net.layer3, net.layer4]
             self.frozen = stages[: frozen_stages + 1]
             for m in self.frozen:
@@ -123,6 +125,7 @@ class ImageBackbone(nn.Module):
                 _load_timm_features(net, name, weights, tuple(image_size))
             self.net, self.kind = net, "swin"
             self.out_channels = list(net.feature_info.channels())
+            self.c2_channels = None
         else:
             raise ValueError(f"unknown backbone {name!r} (torchvision resnet* or timm swin*)")
 
@@ -139,11 +142,16 @@ class ImageBackbone(nn.Module):
             m.eval()
         return self
 
-    def forward(self, x: Tensor) -> tuple[Tensor, ...]:
+    def forward(self, x: Tensor, with_c2: bool = False) -> tuple[Tensor, ...]:
+        """The features, finest first; ``with_c2`` (ResNet only): ``layer1``'s stride-4 C2 before them."""
         if self.kind == "resnet":
-            c3 = self.stem(x)
+            c2 = self.stem[:5](x)  # conv1, bn1, relu, maxpool, layer1
+            c3 = self.stem[5](c2)
             c4 = self.c4(c3)
-            return (c3, c4, self.c5(c4)) if self.with_c3 else (c4, self.c5(c4))
+            out = (c3, c4, self.c5(c4)) if self.with_c3 else (c4, self.c5(c4))
+            return (c2, *out) if with_c2 else out
+        if with_c2:
+            raise ValueError("C2 features are implemented for ResNet backbones")
         return tuple(f.permute(0, 3, 1, 2).contiguous() for f in self.net(x))  # timm swin is NHWC
 
 

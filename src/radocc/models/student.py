@@ -37,11 +37,13 @@ class LSSViewTransform(nn.Module):
 
     With ``stereo=True`` the depth logits also take a branch on the plane-sweep cost against the previous
     keyframe's features (:mod:`radocc.ops.stereo`), concatenated with the features; ``forward`` then needs
-    ``prev_feats`` and ``cur_from_prev``.
+    ``stereo_feats`` and ``cur_from_prev``. ``match_channels``: the channels of the features it matches
+    (default ``in_channels``: the lift's own).
     """
 
     def __init__(self, in_channels: int, context_channels: int, depths: Tensor, grid: VoxelGrid,
-                 depth_blocks: int = 0, evidence: bool = False, aspp: bool = False, stereo: bool = False) -> None:
+                 depth_blocks: int = 0, evidence: bool = False, aspp: bool = False, stereo: bool = False,
+                 match_channels: int | None = None) -> None:
         super().__init__()
         self.register_buffer("depths", depths, persistent=False)
         self.net = nn.Conv2d(in_channels, len(depths) + context_channels, 1)
@@ -64,7 +66,7 @@ class LSSViewTransform(nn.Module):
         self.match = self.stereo_branch = None
         if stereo:
             d, cm = len(depths), max(1, in_channels // 2)
-            self.match = nn.Conv2d(in_channels, cm, 1)
+            self.match = nn.Conv2d(match_channels or in_channels, cm, 1)
             last = nn.Conv2d(in_channels, d, 1)
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
@@ -111,24 +113,33 @@ class LSSViewTransform(nn.Module):
         return torch.cat([vol[:, : self.c], torch.log1p(vol[:, self.c :])], 1)
 
     def forward(self, feats: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor,
-                image_hw: tuple[int, int], depth_bins: Tensor | None = None, prev_feats: Tensor | None = None,
-                cur_from_prev: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                image_hw: tuple[int, int], depth_bins: Tensor | None = None,
+                stereo_feats: tuple[Tensor, Tensor] | None = None, cur_from_prev: Tensor | None = None
+                ) -> tuple[Tensor, Tensor]:
         """feats (B, N, C, h, w) -> volume (B, out_channels, X, Y, Z) and depth probabilities (B, N, D, h, w);
-        ``depth_bins`` (B, N, h, w): see :meth:`lift`; ``prev_feats`` (B, N, C, h, w) the previous keyframe's
-        features and ``cur_from_prev`` (B, 4, 4) its ego pose in the current ego frame: a stereo lift's."""
+        ``depth_bins`` (B, N, h, w): see :meth:`lift`. A stereo lift's: ``stereo_feats``, the features it
+        matches of the current and the previous keyframe, each (B, N, C', k h, k w) for an integer k >= 1
+        (the cost is computed at k h x k w and averaged over each k x k patch), and ``cur_from_prev``
+        (B, 4, 4), the previous keyframe's ego pose in the current ego frame."""
         b, n, c, h, w = feats.shape
         if depth_bins is not None and tuple(depth_bins.shape) != (b, n, h, w):
             raise ValueError(f"depth_bins has shape {tuple(depth_bins.shape)}, the lift's feature map {(b, n, h, w)}")
         cost = None
         if self.stereo:
-            if prev_feats is None or cur_from_prev is None:
+            if stereo_feats is None or cur_from_prev is None:
                 raise ValueError("a stereo lift needs the previous keyframe's features and pose")
-            if prev_feats.shape != feats.shape:
-                raise ValueError(f"prev_feats has shape {tuple(prev_feats.shape)}, the features {tuple(feats.shape)}")
+            cur, prev = stereo_feats
+            kh, kw = cur.shape[-2] // h, cur.shape[-1] // w
+            if cur.shape != prev.shape or cur.shape[:2] != (b, n) or kh < 1 or kh != kw or cur.shape[-2:] != (kh * h, kw * w):
+                raise ValueError(f"stereo features {tuple(cur.shape)} and {tuple(prev.shape)} must be alike and "
+                                 f"an integer multiple of the lift's {(b, n, c, h, w)}")
             with torch.no_grad():
-                grid, valid = plane_sweep_grid(K, cam2ego, img_aug, bda, cur_from_prev, (h, w), image_hw, self.depths)
-            cost = plane_sweep_cost(self.match(feats.flatten(0, 1)), self.match(prev_feats.flatten(0, 1)),
-                                    grid.flatten(0, 1), valid.flatten(0, 1))
+                grid, valid = plane_sweep_grid(K, cam2ego, img_aug, bda, cur_from_prev, (kh * h, kw * w), image_hw,
+                                               self.depths)
+            cost = plane_sweep_cost(self.match(cur.flatten(0, 1)), self.match(prev.flatten(0, 1)), grid.flatten(0, 1),
+                                    valid.flatten(0, 1))
+            if kh > 1:
+                cost = nn.functional.avg_pool2d(cost, kh)
         depth, lifted = self.lift(feats.flatten(0, 1), None if depth_bins is None else depth_bins.flatten(0, 1), cost)
         lifted = lifted.view(b, n, len(self.depths), h, w, self.out_channels)
         with torch.no_grad():
@@ -168,8 +179,14 @@ class CameraStudent(nn.Module):
         if s.stereo and s.history:
             raise ValueError("[student] stereo with history > 0 is not supported: the history frames would need "
                              "their own previous keyframes")
+        if s.stereo_features not in ("neck", "c2"):
+            raise ValueError(f"[student] stereo_features must be 'neck' or 'c2', got {s.stereo_features!r}")
+        self.stereo_c2 = s.stereo and s.stereo_features == "c2"
+        if self.stereo_c2 and self.backbone.c2_channels is None:
+            raise ValueError("[student] stereo_features = 'c2' needs a ResNet backbone")
         self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid, s.depth_blocks,
-                                    s.lift_evidence, s.depth_aspp, s.stereo)
+                                    s.lift_evidence, s.depth_aspp, s.stereo,
+                                    self.backbone.c2_channels if self.stereo_c2 else None)
         self.history, self.depth_oracle, self.stereo = s.history, s.depth_oracle, s.stereo
         if s.lift_upsample < 1:
             raise ValueError(f"[student] lift_upsample must be >= 1, got {s.lift_upsample}")
@@ -180,22 +197,28 @@ class CameraStudent(nn.Module):
         self.decoder = build_decoder(s.decoder, c, s.decoder_channels, s.decoder_blocks, s.num_classes, self.grid.shape[2])
         self.feature_channels = c
 
-    def features(self, images: Tensor) -> Tensor:
-        """images (B, N, 3, H, W) -> the lift's features (B, N, C, h, w): backbone, neck, ``lift_upsample``."""
+    def features(self, images: Tensor, with_c2: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """images (B, N, 3, H, W) -> the lift's features (B, N, C, h, w): backbone, neck, ``lift_upsample``;
+        ``with_c2``: also the backbone's stride-4 C2 (B, N, C2, H / 4, W / 4)."""
         b, n = images.shape[:2]
-        f = self.neck(*self.backbone(images.flatten(0, 1)))
+        levels = self.backbone(images.flatten(0, 1), with_c2=with_c2)
+        f = self.neck(*levels[1:]) if with_c2 else self.neck(*levels)
         if self.lift_upsample > 1:
             f = nn.functional.interpolate(f, scale_factor=self.lift_upsample, mode="bilinear", align_corners=False)
-        return f.view(b, n, *f.shape[1:])
+        f = f.view(b, n, *f.shape[1:])
+        return (f, levels[0].view(b, n, *levels[0].shape[1:])) if with_c2 else f
 
     def encode(self, images: Tensor, K, cam2ego, img_aug, bda, depth_bins: Tensor | None = None,
                prev_images: Tensor | None = None, cur_from_prev: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        prev = None
-        if prev_images is not None:
-            with torch.no_grad():
-                prev = self.features(prev_images)
-        return self.view(self.features(images), K, cam2ego, img_aug, bda, tuple(images.shape[-2:]), depth_bins,
-                         prev, cur_from_prev)
+        """One frame's volume and depth; ``prev_images`` (B, N, 3, H, W) and ``cur_from_prev`` (B, 4, 4): the
+        previous keyframe a stereo lift matches against (its backbone runs without gradients)."""
+        if prev_images is None:
+            return self.view(self.features(images), K, cam2ego, img_aug, bda, tuple(images.shape[-2:]), depth_bins)
+        with torch.no_grad():
+            prev = self.features(prev_images, self.stereo_c2)
+        cur = self.features(images, self.stereo_c2)
+        f, pair = (cur[0], (cur[1], prev[1])) if self.stereo_c2 else (cur, (cur, prev))
+        return self.view(f, K, cam2ego, img_aug, bda, tuple(images.shape[-2:]), depth_bins, pair, cur_from_prev)
 
     def lift_shape(self, image_hw: tuple[int, int]) -> tuple[int, int]:
         """(h, w) of the feature map the lift casts its rays from, for (H, W) input images."""
