@@ -419,6 +419,8 @@ def test_stereo_lift_starts_as_without_it_trains_and_refuses_what_it_cannot_do(t
         st(**_inputs())
     with pytest.raises(ValueError, match="not supported"):
         CameraStudent(dataclasses.replace(scfg, student=dataclasses.replace(scfg.student, history=1)))
+    with pytest.raises(ValueError, match="stereo_features must be 'neck' or 'c2'"):
+        CameraStudent(dataclasses.replace(scfg, student=dataclasses.replace(scfg.student, stereo_features="c3")))
     with torch.no_grad():  # the teacher's camera branch has no stereo lift and ignores the frame
         out = FusionTeacher(scfg).eval()([_points()], **args)
     assert out["logits"].shape[1] == 18

@@ -87,7 +87,7 @@ class StudentConfig:
     """Temporal stereo in the lift (BEVStereo / SOLOFusion's short-term matching, not in the paper or BEVDet):
     each feature pixel at each depth bin is projected into the same camera one keyframe earlier
     (``radocc.ops.stereo``), and the cosine similarity of learned matching features there (a 1x1
-    convolution of the neck's features, half its channels) is fed with the features to a branch whose
+    convolution of the features ``stereo_features`` names, to half the neck's channels) is fed with the features to a branch whose
     output is added to the depth logits; its last layer starts at zero, so a student starts as without
     it. The previous keyframe's images go through the backbone and neck without gradients. Reads the
     previous keyframe as ``history = 1`` does, but fuses no volume of it; ``history`` > 0 with it is not
@@ -100,11 +100,6 @@ class StudentConfig:
     """Channels of the lifted volume."""
     history: int = 0
     """History frames fused by warping (paper: 3 on val, 8 on test)."""
-
-    @property
-    def history_frames(self) -> int:
-        """Previous keyframes a sample must carry: ``history``, or 1 for ``stereo``'s matching."""
-        return max(self.history, int(self.stereo))
     decoder: str = "ssc"
     """``ssc`` (3D conv blocks, concatenated, linear projection), ``bev`` (FlashOcc channel-to-height,
     2D convs at one scale) or ``bev_unet`` (2D convs at strides 1, 2, 4 with skips, channel-to-height;
@@ -118,6 +113,11 @@ class StudentConfig:
     kind: str = "lss"
     """``lss``: the BEVDet-style student above (dense track); ``tpv``: the TPVFormer-style student of the
     paper's sparse track (``radocc.models.TPVStudent``, the same backbone + neck, the ``[tpv]`` table)."""
+
+    @property
+    def history_frames(self) -> int:
+        """Previous keyframes a sample must carry: ``history``, or 1 for ``stereo``'s matching."""
+        return max(self.history, int(self.stereo))
 
 
 @dataclass
