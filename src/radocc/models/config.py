@@ -91,7 +91,9 @@ class StudentConfig:
     output is added to the depth logits; its last layer starts at zero, so a student starts as without
     it. The previous keyframe's images go through the backbone and neck without gradients. Reads the
     previous keyframe as ``history = 1`` does, but fuses no volume of it; ``history`` > 0 with it is not
-    supported. Camera motion gives depth where one image does not (a textured wall beside the road)."""
+    supported. Camera motion gives depth where one image does not (a textured wall beside the road). Measured in
+    the study regime (docs/results.md, eighteenth part): with ``stereo_features = "c2"`` 22.19 mIoU over 3 seeds
+    against the baseline's 22.29, manmade unchanged, 1.67x the step; with ``neck`` -2.07 at one seed."""
     stereo_features: str = "neck"
     """What ``stereo`` matches: ``neck`` (the lift's own features, stride 8 or 16) or ``c2`` (a ResNet's
     ``layer1`` output at stride 4, matched at its own resolution and the cost averaged over each lift pixel's
