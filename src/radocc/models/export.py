@@ -25,7 +25,10 @@ class DeployedStudent(nn.Module):
     def __init__(self, student: CameraStudent, K: Tensor, cam2ego: Tensor, img_aug: Tensor | None = None) -> None:
         """K (N, 3, 3), cam2ego (N, 4, 4), img_aug (N, 3, 3) of the deployed rig (batch 1)."""
         super().__init__()
-        if student.history or getattr(student, "stereo", False):
+        if student.depth_oracle:
+            raise ValueError("a [student] depth_oracle student takes LiDAR depth beside the images: it is a diagnostic "
+                             "and is not exported")
+        if student.history or student.stereo:
             raise ValueError("export supports students without history frames (history = 0, stereo = false)")
         self.s = student.eval()
         n = K.shape[0]
@@ -83,9 +86,6 @@ def export_student(student, K: Tensor, cam2ego: Tensor, out: str | Path, fmt: st
             K (N, 3, 3), cam2ego (N, 4, 4): the rig.
         out: the file to write. Returns its path.
     """
-    if getattr(student, "depth_oracle", False):
-        raise ValueError("a [student] depth_oracle student takes LiDAR depth beside the images: it is a diagnostic "
-                         "and is not exported")
     if fmt not in ("onnx", "pt2"):
         raise ValueError(f"format must be 'onnx' or 'pt2', got {fmt!r}")
     from radocc.models.tpv import TPVStudent

@@ -240,10 +240,8 @@ class CameraStudent(nn.Module):
                 raise ValueError(f"this student takes {frames} history frame(s): pass history_images and history_poses")
             if history_images.shape[1] != frames:
                 raise ValueError(f"history_images has {history_images.shape[1]} frames, the config asks {frames}")
-        if self.stereo:
-            vol, depth = self.encode(images, K, cam2ego, img_aug, bda, depth_bins, history_images[:, 0], history_poses[:, 0])
-        else:
-            vol, depth = self.encode(images, K, cam2ego, img_aug, bda, depth_bins)
+        prev, pose = (history_images[:, 0], history_poses[:, 0]) if self.stereo else (None, None)
+        vol, depth = self.encode(images, K, cam2ego, img_aug, bda, depth_bins, prev, pose)
         if self.history:
             vols = [vol]
             for j in range(self.history):
