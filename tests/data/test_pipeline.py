@@ -237,3 +237,38 @@ def test_training_sampler_yields_epoch_and_index_and_resumes_in_place():
     assert len(full) == 12 and [e for e, _ in full] == [0] * 5 + [1] * 5 + [2] * 2
     assert sorted(i for e, i in full if e == 0) == list(range(5))  # each epoch is a permutation
     assert list(StepSampler(5, seed=2, batch_size=2, total_steps=6, start_step=4)) == full[8:]
+
+
+def test_train_config_sets_the_image_rescale_and_rotation_ranges(synth_root):
+    """``[train] image_scale = [1, 1]`` and ``image_rotate_deg = [0, 0]``: every training image is the eval resize,
+    horizontally flipped or not (the flip stays on); the preset's ranges give rescaled, rotated images; a bad range
+    is refused."""
+    import dataclasses
+
+    from radocc.data.augment import AugConfig
+    from radocc.engine.run import data_config
+    from radocc.models.config import load_config
+
+    cfg = load_config("tiny")
+    index = build_index(synth_root, VERSION, progress=False)
+    plain = OccDataset(index, "train", data_config(cfg, "baseline", segments=False), train=False)[0]["img_aug"]
+    base = plain[0, :2, :2]
+    assert torch.allclose(base, torch.diag(base.diagonal()))  # a resize, no rotation
+    flat = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, image_scale=(1.0, 1.0), image_rotate_deg=(0.0, 0.0)))
+    ds = OccDataset(index, "train", data_config(flat, "baseline", segments=False), train=True, seed=3)
+    flips = set()
+    for e in range(4):
+        a = ds[(e, 0)]["img_aug"]
+        for v in range(a.shape[0]):
+            assert torch.allclose(a[v, :2, :2].abs(), base.abs(), atol=1e-6)  # the eval scale, no rotation
+            assert torch.allclose(a[v, 1, 2], plain[v, 1, 2], atol=1e-4)  # the same rows: the horizon stays put
+            flips.add(bool(a[v, 0, 0] < 0))
+    assert flips == {True, False}
+    aug = OccDataset(index, "train", data_config(cfg, "baseline", segments=False), train=True, seed=3)[(0, 0)]["img_aug"]
+    assert not torch.allclose(aug[:, :2, :2].abs(), base.abs().expand(aug.shape[0], 2, 2), atol=1e-3)
+    with pytest.raises(ValueError, match="scale range"):
+        AugConfig(scale=(1.1, 0.9))
+    with pytest.raises(ValueError, match="scale range"):
+        AugConfig(scale=(0.0, 1.0))
+    with pytest.raises(ValueError, match="rotation range"):
+        AugConfig(rotate_deg=(5.0, -5.0))

@@ -25,6 +25,13 @@ class AugConfig:
     flip_p: float = 0.5
     bev_flip_p: float = 0.5
 
+    def __post_init__(self):
+        lo, hi = self.scale
+        if not 0 < lo <= hi:
+            raise ValueError(f"image scale range must be 0 < low <= high, got {tuple(self.scale)}")
+        if not self.rotate_deg[0] <= self.rotate_deg[1]:
+            raise ValueError(f"image rotation range must be low <= high, got {tuple(self.rotate_deg)}")
+
 
 def image_aug_matrix(scale: float, crop: tuple[float, float], flip: bool, rotate_deg: float, out_w: int, out_h: int) -> np.ndarray:
     """3x3 original -> augmented pixel transform: scale, crop (shift by -crop), flip, rotate about the centre."""

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
+from radocc.data.augment import AugConfig
 from radocc.data.dataset import DataConfig, OccDataset, collate
 from radocc.engine.module import OccupancyModule, predict_at_points, predict_logits, select_mask
 from radocc.metrics import LidarSegMetric, OccupancyMetric
@@ -20,8 +21,9 @@ COLUMNS = ("others", "barrier", "bicycle", "bus", "car", "construction_vehicle",
 
 
 def data_config(cfg: ModelConfig, stage: str, segments: bool) -> DataConfig:
+    aug = AugConfig(scale=tuple(cfg.train.image_scale), rotate_deg=tuple(cfg.train.image_rotate_deg))
     return DataConfig(grid=cfg.grid.build(), input_size=tuple(cfg.student.image_size), history=cfg.student.history_frames,
-                      lidar=True, segments=cfg.train.segments if segments else None)
+                      lidar=True, segments=cfg.train.segments if segments else None, aug=aug)
 
 
 def load_checkpoint(path: str | Path) -> tuple[ModelConfig, str, dict]:

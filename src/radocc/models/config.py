@@ -335,6 +335,14 @@ class TrainConfig:
     baseline, uses 0.05; 0 switches it off. Applies to the baseline and the distilled student alike."""
     segments: str = "instance"
     """Segments for SAD: ``instance`` or a folder of ``radocc segments`` maps."""
+    image_scale: tuple[float, float] = (0.94, 1.11)
+    """Range of the random rescale of each training image (the paper's supp.), drawn per image. The
+    crop keeps the image's bottom, as BEVDet's does, so a rescale also moves the horizon's row:
+    without being told (nothing in the lift is), the depth branch sees the same wall at a rescaled
+    size and height. (1, 1) = no rescale."""
+    image_rotate_deg: tuple[float, float] = (-5.4, 5.4)
+    """Range of the random in-plane rotation of each training image, in degrees; (0, 0) = none. The
+    horizontal flip (p = 0.5) and the BEV flips stay on whatever these are."""
     seed: int = 0
     """Seed of everything random."""
 
@@ -373,7 +381,7 @@ def _build(cls, data: dict, where: str):
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         if isinstance(default, tuple):
-            if not isinstance(value, list) or len(value) != len(default):
+            if not isinstance(value, (list, tuple)) or len(value) != len(default):
                 raise ValueError(f"{where}.{name}: expected a list of {len(default)} numbers, got {value!r}")
             value = tuple(value)
         elif isinstance(default, bool) and not isinstance(value, bool):
