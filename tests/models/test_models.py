@@ -159,7 +159,8 @@ def test_configs_refuse_unknown_and_mistyped_fields(tmp_path):
 
 @pytest.mark.parametrize("lift_upsample,neck_stride,lift", [(1, 16, {}), (2, 16, {}), (1, 8, {}),
                                                             (1, 8, {"depth_blocks": 1, "lift_evidence": True}),
-                                                            (1, 8, {"depth_blocks": 1, "depth_aspp": True})])
+                                                            (1, 8, {"depth_blocks": 1, "depth_aspp": True}),
+                                                            (1, 8, {"depth_blocks": 1, "camera_aware": True})])
 def test_onnx_and_pt2_exports_equal_pytorch_without_deprecation_warnings(tmp_path, lift_upsample, neck_stride, lift):
     import warnings
 
@@ -174,6 +175,9 @@ def test_onnx_and_pt2_exports_equal_pytorch_without_deprecation_warnings(tmp_pat
     st = CameraStudent(cfg).eval()
     if st.view.depth_branch is not None:  # a trained branch: its last layer is no longer zero
         torch.nn.init.normal_(st.view.depth_branch[-1].weight, std=0.3)
+    if st.view.camera_aware:  # trained gates
+        for gate in (st.view.context_gate, st.view.depth_gate):
+            torch.nn.init.normal_(gate.net[-1].weight, std=0.5)
     K, T = nuscenes_rig(64, 96)
     with warnings.catch_warnings():
         warnings.simplefilter("error", DeprecationWarning)  # the legacy exporters warn; torch.export does not
@@ -380,6 +384,59 @@ def test_depth_aspp_ends_the_depth_branch_starts_as_without_it_and_trains():
     assert dead == []
     with pytest.raises(ValueError, match="depth_blocks >= 1"):
         CameraStudent(dataclasses.replace(acfg, student=dataclasses.replace(acfg.student, depth_blocks=0)))
+
+
+def test_camera_vector_holds_bevdepths_27_entries():
+    from radocc.models.student import camera_aware_input
+
+    K = torch.tensor([[10.0, 0, 3], [0, 20, 4], [0, 0, 1]])[None, None].repeat(1, 2, 1, 1)
+    aug = torch.tensor([[0.9, 0.1, 5.0], [-0.1, 0.9, -6.0], [0, 0, 1]])[None, None].repeat(1, 2, 1, 1)
+    bda = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))[None]
+    T = torch.eye(4)[None, None].repeat(1, 2, 1, 1)
+    T[0, 1, :3, 3] = torch.tensor([1.0, 2.0, 3.0])
+    v = camera_aware_input(K, T, aug, bda, (40, 50))
+    assert v.shape == (1, 2, 27)
+    assert v[0, 0, :15].tolist() == pytest.approx([0.2, 0.5, 0.06, 0.1, 0.9, 0.1, 0.1, -0.1, 0.9, -0.15, -1, 0, 0, 1, 1])
+    assert v[0, 1, 15:].tolist() == pytest.approx([1, 0, 0, 1, 0, 1, 0, 2, 0, 0, 1, 3])
+
+
+def test_camera_aware_lift_starts_as_without_it_reads_the_camera_and_exports(tmp_path):
+    """``[student] camera_aware``: both gates are exactly 1 at initialisation, so the student starts as the one
+    without them; once their last layers are not zero the depth depends on the image augmentation it is told
+    (same pixels, another ``img_aug``) and every gate parameter gets a gradient; the deployed student (its rig's
+    camera vectors baked in) equals the student; refused without depth blocks and for the TPV student; the
+    teacher's camera branch has no gates."""
+    from radocc.models import build_student
+    from radocc.models.export import DeployedStudent
+
+    cfg = _small("tiny", depth_blocks=1, neck_stride=8)
+    ccfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, camera_aware=True))
+    torch.manual_seed(0)
+    plain, st = CameraStudent(cfg).eval(), CameraStudent(ccfg).eval()
+    st.load_state_dict(plain.state_dict(), strict=False)
+    args = _inputs()
+    with torch.no_grad():
+        assert torch.allclose(st(**args)["logits"], plain(**args)["logits"], atol=1e-6)
+    for gate in (st.view.context_gate, st.view.depth_gate):
+        torch.nn.init.normal_(gate.net[-1].weight, std=0.5)
+    torch.nn.init.normal_(st.view.depth_branch[-1].weight, std=0.1)
+    other = dict(args, img_aug=args["img_aug"].clone())
+    other["img_aug"][..., 1, 2] = 16.0  # every view said to be moved down by 16 pixels (the pixels are the same)
+    with torch.no_grad():
+        assert not torch.allclose(st(**args)["depth"], st(**other)["depth"], atol=1e-4)
+        K, T = nuscenes_rig(64, 96)
+        deployed = DeployedStudent(st, K, T).eval()
+        assert torch.allclose(deployed(args["images"]), st(**args)["logits"], atol=1e-5)
+    st.train()
+    st(**_inputs(b=2))["depth"].square().sum().backward()
+    dead = [n for n, p in st.view.named_parameters()
+            if n.split(".")[0] in ("context_gate", "depth_gate") and (p.grad is None or p.grad.abs().sum() == 0)]
+    assert dead == []
+    with pytest.raises(ValueError, match="depth_blocks >= 1"):
+        CameraStudent(dataclasses.replace(ccfg, student=dataclasses.replace(ccfg.student, depth_blocks=0)))
+    with pytest.raises(ValueError, match="TPV"):
+        build_student(dataclasses.replace(ccfg, student=dataclasses.replace(ccfg.student, kind="tpv")))
+    assert not FusionTeacher(ccfg).camera.view.camera_aware
 
 
 @pytest.mark.parametrize("features", ["neck", "c2"])

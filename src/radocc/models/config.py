@@ -94,6 +94,16 @@ class StudentConfig:
     supported. Camera motion gives depth where one image does not (a textured wall beside the road). Measured in
     the study regime (docs/results.md, eighteenth part): with ``stereo_features = "c2"`` 22.19 mIoU over 3 seeds
     against the baseline's 22.29, manmade unchanged, 1.67x the step; with ``neck`` -2.07 at one seed."""
+    camera_aware: bool = False
+    """The lift's depth and context are told the camera: BEVDepth's camera-aware DepthNet (BEVDet-occ's,
+    the paper's baseline, in the authors' code), whose 27 inputs per view are the intrinsics (fx, fy, cx,
+    cy), the image augmentation (its 2 x 3 block), the BEV augmentation (5 entries) and cam2ego (3 x 4),
+    each through an MLP to a squeeze-excitation gate on the features that give the depth logits and on
+    those that give the context. Scaled by fixed factors, not BEVDepth's batch norm, which one sample a
+    step breaks (``radocc.models.student.camera_aware_input``). The random rescale and rotation of every training image
+    (``[train] image_scale``, ``image_rotate_deg``) move the horizon and scale the scene by up to 11%, and
+    the back camera's focal length is 0.64x the others'; without this the depth branch is told neither.
+    Each gate is ``2 sigmoid(.)`` with its last layer at zero, so a student starts as without it."""
     stereo_features: str = "neck"
     """What ``stereo`` matches: ``neck`` (the lift's own features, stride 8 or 16) or ``c2`` (a ResNet's
     ``layer1`` output at stride 4, matched at its own resolution and the cost averaged over each lift pixel's

@@ -15,7 +15,7 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
-from radocc.models.student import CameraStudent
+from radocc.models.student import CameraStudent, camera_aware_input
 from radocc.ops.voxel_pool import frustum_points, voxel_pool_index
 
 
@@ -47,10 +47,14 @@ class DeployedStudent(nn.Module):
         self.register_buffer("order", order)
         self.register_buffer("starts", ends - counts)
         self.register_buffer("ends", ends)
+        cam = None  # a camera-aware lift's camera vectors, constants of the rig
+        if student.view.camera_aware:
+            cam = camera_aware_input(K[None], cam2ego[None], img_aug[None], torch.eye(4)[None], (h, w))[0]
+        self.register_buffer("cam", cam)
 
     def forward(self, images: Tensor) -> Tensor:
         s = self.s
-        _, lifted = s.view.lift(s.features(images).flatten(0, 1))
+        _, lifted = s.view.lift(s.features(images).flatten(0, 1), cam=self.cam)
         c = s.view.out_channels
         pts = lifted.reshape(-1, c)[self.order].double()  # (M, C), sorted by voxel (batch 1)
         cs = torch.cat([pts.new_zeros(1, c), torch.cumsum(pts, 0)], 0)

@@ -27,6 +27,47 @@ def depth_evidence(depth: Tensor) -> Tensor:
     return torch.stack([depth, 1.0 - cum, cum - depth], 1)
 
 
+CAMERA_INPUTS = 27
+
+
+def camera_aware_input(K: Tensor, cam2ego: Tensor, img_aug: Tensor, bda: Tensor, image_hw: tuple[int, int]) -> Tensor:
+    """BEVDepth's per-view camera vector: K (B, N, 3, 3), cam2ego (B, N, 4, 4), img_aug (B, N, 3, 3),
+    bda (B, 4, 4), the input images' (H, W) -> (B, N, 27): fx / W, fy / H, cx / W, cy / H; the image
+    augmentation's 2 x 3 block row by row, its translations divided by W and H; the BEV augmentation's
+    entries (0, 0), (0, 1), (1, 0), (1, 1), (2, 2); cam2ego's 3 x 4 block row by row (metres).
+
+    BEVDepth batch-normalises the raw vector instead. With one sample a step, as here, a batch's six views
+    share their BEV flip, so its batch variance is 0 and training never sees it, while evaluation with the
+    running statistics divides the flip's +-1 by sqrt(eps) (this student's first run: 17.93 mIoU, 23.06
+    with the batch statistics). Fixed scales put every entry near [-1, 1] for any batch size."""
+    b, n = K.shape[:2]
+    h, w = image_hw
+    bda = bda[:, None].expand(b, n, 4, 4)
+    parts = [K[..., 0, 0] / w, K[..., 1, 1] / h, K[..., 0, 2] / w, K[..., 1, 2] / h]
+    parts += [img_aug[..., 0, 0], img_aug[..., 0, 1], img_aug[..., 0, 2] / w,
+              img_aug[..., 1, 0], img_aug[..., 1, 1], img_aug[..., 1, 2] / h]
+    parts += [bda[..., i, j] for i, j in ((0, 0), (0, 1), (1, 0), (1, 1), (2, 2))]
+    return torch.cat([torch.stack(parts, -1), cam2ego[..., :3, :].reshape(b, n, 12)], -1)
+
+
+class CameraGate(nn.Module):
+    """BEVDepth's camera-aware squeeze-excitation: an MLP of the camera vector (M, 27) to a gate per channel
+    on features (M, C, h, w), ``x * 2 sigmoid(expand(relu(reduce(mlp(cam)))))``. The factor 2 and the zero
+    ``expand`` make the gate exactly 1 at initialisation (BEVDepth's is ``sigmoid``, 0.5 on average)."""
+
+    def __init__(self, channels: int, inputs: int = CAMERA_INPUTS) -> None:
+        super().__init__()
+        expand = nn.Linear(channels, channels)
+        nn.init.zeros_(expand.weight)
+        nn.init.zeros_(expand.bias)
+        self.net = nn.Sequential(nn.Linear(inputs, channels), nn.ReLU(inplace=True), nn.Linear(channels, channels),
+                                 nn.Linear(channels, channels), nn.ReLU(inplace=True), expand)
+
+    def forward(self, x: Tensor, cam: Tensor) -> Tensor:
+        w = self.net[0].weight
+        return x * (2.0 * torch.sigmoid(self.net(cam.to(w.dtype))))[..., None, None].to(x.dtype)
+
+
 class LSSViewTransform(nn.Module):
     """Per-pixel depth distribution (softmax over bins) x context features, pooled into voxels.
 
@@ -39,17 +80,23 @@ class LSSViewTransform(nn.Module):
     keyframe's features (:mod:`radocc.ops.stereo`), concatenated with the features; ``forward`` then needs
     ``stereo_feats`` and ``cur_from_prev``. ``match_channels``: the channels of the features it matches
     (default ``in_channels``: the lift's own).
+
+    With ``camera_aware=True`` (BEVDepth's DepthNet) the features that give the context and the depth logits
+    are each gated by a :class:`CameraGate` of the view's :func:`camera_aware_input`; ``lift`` then needs
+    ``cam`` and ``forward`` computes it from the geometry it gets.
     """
 
     def __init__(self, in_channels: int, context_channels: int, depths: Tensor, grid: VoxelGrid,
                  depth_blocks: int = 0, evidence: bool = False, aspp: bool = False, stereo: bool = False,
-                 match_channels: int | None = None) -> None:
+                 match_channels: int | None = None, camera_aware: bool = False) -> None:
         super().__init__()
         self.register_buffer("depths", depths, persistent=False)
         self.net = nn.Conv2d(in_channels, len(depths) + context_channels, 1)
         self.depth_branch = None
         if aspp and depth_blocks < 1:
             raise ValueError("[student] depth_aspp ends the depth branch: set depth_blocks >= 1")
+        if camera_aware and depth_blocks < 1:
+            raise ValueError("[student] camera_aware gates the depth branch's input: set depth_blocks >= 1")
         if depth_blocks > 0:
             layers = []
             for _ in range(depth_blocks):
@@ -73,10 +120,14 @@ class LSSViewTransform(nn.Module):
             self.stereo_branch = nn.Sequential(nn.Conv2d(d + in_channels, in_channels, 3, padding=1, bias=False),
                                                nn.BatchNorm2d(in_channels), nn.ReLU(inplace=True), last)
         self.stereo = stereo
+        self.camera_aware, self.context_gate, self.depth_gate = camera_aware, None, None
+        if camera_aware:
+            self.context_gate, self.depth_gate = CameraGate(in_channels), CameraGate(in_channels)
         self.c, self.grid, self.evidence = context_channels, grid, evidence
         self.out_channels = context_channels + (3 if evidence else 0)
 
-    def lift(self, f: Tensor, depth_bins: Tensor | None = None, cost: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def lift(self, f: Tensor, depth_bins: Tensor | None = None, cost: Tensor | None = None,
+             cam: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Features (M, C_in, h, w) -> depth probabilities (M, D, h, w) and the frustum points' values
         (M, D, h, w, out_channels), before pooling (the export path pools them its own way).
 
@@ -85,14 +136,22 @@ class LSSViewTransform(nn.Module):
         probabilities stay the predicted ones (what the depth loss supervises).
 
         ``cost`` (M, D, h, w), the stereo lift's plane-sweep cost (:func:`radocc.ops.stereo.plane_sweep_cost`):
-        required with ``stereo`` and refused without it."""
+        required with ``stereo`` and refused without it.
+
+        ``cam`` (M, 27), each view's :func:`camera_aware_input`: required with ``camera_aware`` and refused
+        without it."""
         if self.stereo != (cost is not None):
             raise ValueError("a stereo lift takes the plane-sweep cost and other lifts none")
+        if self.camera_aware != (cam is not None):
+            raise ValueError("a camera-aware lift takes the camera vector (camera_aware_input) and other lifts none")
+        fd = f
+        if cam is not None:
+            f, fd = self.context_gate(f, cam), self.depth_gate(f, cam)
         x = self.net(f)
         d = len(self.depths)
         logits = x[:, :d]
         if self.depth_branch is not None:
-            logits = logits + self.depth_branch(f)
+            logits = logits + self.depth_branch(fd)
         if cost is not None:
             logits = logits + self.stereo_branch(torch.cat([cost.to(f.dtype), f], 1))
         depth = logits.softmax(1)
@@ -140,7 +199,8 @@ class LSSViewTransform(nn.Module):
                                     valid.flatten(0, 1))
             if kh > 1:
                 cost = nn.functional.avg_pool2d(cost, kh)
-        depth, lifted = self.lift(feats.flatten(0, 1), None if depth_bins is None else depth_bins.flatten(0, 1), cost)
+        cam = camera_aware_input(K, cam2ego, img_aug, bda, image_hw).flatten(0, 1) if self.camera_aware else None
+        depth, lifted = self.lift(feats.flatten(0, 1), None if depth_bins is None else depth_bins.flatten(0, 1), cost, cam)
         lifted = lifted.view(b, n, len(self.depths), h, w, self.out_channels)
         with torch.no_grad():
             pts = frustum_points(K, cam2ego, img_aug, bda, (h, w), image_hw, self.depths)
@@ -186,7 +246,7 @@ class CameraStudent(nn.Module):
             raise ValueError("[student] stereo_features = 'c2' needs a ResNet backbone")
         self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid, s.depth_blocks,
                                     s.lift_evidence, s.depth_aspp, s.stereo,
-                                    self.backbone.c2_channels if self.stereo_c2 else None)
+                                    self.backbone.c2_channels if self.stereo_c2 else None, s.camera_aware)
         self.history, self.depth_oracle, self.stereo = s.history, s.depth_oracle, s.stereo
         if s.lift_upsample < 1:
             raise ValueError(f"[student] lift_upsample must be >= 1, got {s.lift_upsample}")

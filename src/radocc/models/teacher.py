@@ -70,8 +70,8 @@ class FusionTeacher(nn.Module):
         cin = self.lidar.out_channels
         if t.use_camera:
             # the camera branch trains every stage: [student] frozen_stages is the student's alone, and so is
-            # the depth_oracle diagnostic, and the stereo lift (the teacher has the LiDAR's depth)
-            cam_cfg = dataclasses.replace(cfg, student=dataclasses.replace(s, depth_oracle=False, stereo=False))
+            # the depth_oracle diagnostic, the stereo lift and the camera-aware gates (the teacher has the LiDAR's depth)
+            cam_cfg = dataclasses.replace(cfg, student=dataclasses.replace(s, depth_oracle=False, stereo=False, camera_aware=False))
             self.camera = CameraStudent(cam_cfg, frozen=False)
             self.camera.decoder = nn.Identity()  # only its volume features are used
             cin += self.camera.feature_channels

@@ -61,6 +61,8 @@ class TPVStudent(nn.Module):
             raise ValueError("[student] depth_oracle replaces the LSS lift's depth; the TPV student has none")
         if s.stereo:
             raise ValueError("[student] stereo matches the LSS lift's depth bins; the TPV student has none")
+        if s.camera_aware:
+            raise ValueError("[student] camera_aware gates the LSS lift's depth branch; the TPV student has none")
         self.cfg, self.grid = cfg, cfg.grid.build()
         X, Y, Z = self.grid.shape
         if X % t.downsample or Y % t.downsample:
