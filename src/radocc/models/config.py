@@ -103,7 +103,9 @@ class StudentConfig:
     step breaks (``radocc.models.student.camera_aware_input``). The random rescale and rotation of every training image
     (``[train] image_scale``, ``image_rotate_deg``) move the horizon and scale the scene by up to 11%, and
     the back camera's focal length is 0.64x the others'; without this the depth branch is told neither.
-    Each gate is ``2 sigmoid(.)`` with its last layer at zero, so a student starts as without it."""
+    Each gate is ``2 sigmoid(.)`` with its last layer at zero, so a student starts as without it.
+    Measured in the study regime (docs/results.md, nineteenth part): 23.47 mIoU at seed 0, level with the
+    baseline's 23.47; training without the rescale and rotation gains 2.59 instead."""
     stereo_features: str = "neck"
     """What ``stereo`` matches: ``neck`` (the lift's own features, stride 8 or 16) or ``c2`` (a ResNet's
     ``layer1`` output at stride 4, matched at its own resolution and the cost averaged over each lift pixel's
