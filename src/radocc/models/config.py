@@ -353,8 +353,8 @@ class TrainConfig:
     without being told (nothing in the lift is), the depth branch sees the same wall at a rescaled
     size and height. (1, 1) = no rescale. Measured in the study regime (docs/results.md, nineteenth
     part): training with (1, 1) and ``image_rotate_deg = (0, 0)`` gives 24.88 mIoU over 3 seeds against
-    22.29 (+2.59 ± 0.48 paired; manmade 28.2 against 21.0); the presets keep the paper's ranges.
-    Occupancy training only: ``radocc pretrain`` keeps the paper's ranges, so its cached backbone is shared."""
+    22.29 (+2.59 ± 0.48 paired; manmade 28.2 against 21.0), so the ``study`` preset sets (1, 1) since
+    2026-12-22; the other presets keep the paper's ranges. Occupancy training only: ``radocc pretrain`` keeps the paper's ranges, so its cached backbone is shared."""
     image_rotate_deg: tuple[float, float] = (-5.4, 5.4)
     """Range of the random in-plane rotation of each training image, in degrees; (0, 0) = none. The
     horizontal flip (p = 0.5) and the BEV flips stay on whatever these are."""
