@@ -105,7 +105,7 @@ class StudentConfig:
     the back camera's focal length is 0.64x the others'; without this the depth branch is told neither.
     Each gate is ``2 sigmoid(.)`` with its last layer at zero, so a student starts as without it.
     Measured in the study regime (docs/results.md, nineteenth part): 23.47 mIoU at seed 0, level with the
-    baseline's 23.47; training without the rescale and rotation gains 2.59 instead."""
+    augmented baseline's 23.47; training without the rescale and rotation gains 2.59 instead."""
     stereo_features: str = "neck"
     """What ``stereo`` matches: ``neck`` (the lift's own features, stride 8 or 16) or ``c2`` (a ResNet's
     ``layer1`` output at stride 4, matched at its own resolution and the cost averaged over each lift pixel's
@@ -354,7 +354,8 @@ class TrainConfig:
     size and height. (1, 1) = no rescale. Measured in the study regime (docs/results.md, nineteenth
     part): training with (1, 1) and ``image_rotate_deg = (0, 0)`` gives 24.88 mIoU over 3 seeds against
     22.29 (+2.59 ± 0.48 paired; manmade 28.2 against 21.0), so the ``study`` preset sets (1, 1) since
-    2026-12-22; the other presets keep the paper's ranges. Occupancy training only: ``radocc pretrain`` keeps the paper's ranges, so its cached backbone is shared."""
+    2026-12-22; the other presets keep the paper's ranges. Occupancy training only: ``radocc pretrain``
+    keeps the paper's ranges, so its cached backbone is shared."""
     image_rotate_deg: tuple[float, float] = (-5.4, 5.4)
     """Range of the random in-plane rotation of each training image, in degrees; (0, 0) = none. The
     horizontal flip (p = 0.5) and the BEV flips stay on whatever these are."""
