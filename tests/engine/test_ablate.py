@@ -254,7 +254,7 @@ def test_study_pretrains_once_for_the_teacher_and_every_student(world, tmp_path,
             "--seeds", "0", "--steps", "2", "--quiet"]
     assert main(argv) == 0
     first = capsys.readouterr().out
-    assert "about" in first.splitlines()[0] and "min on a 2-core CPU" in first.splitlines()[0]
+    assert "about" in first.splitlines()[0] and "min on the reference 2-core CPU" in first.splitlines()[0]
     assert "(pretrain, baseline)" in first.splitlines()[0]  # no teacher in the estimate
     assert not (out / "teacher").exists()  # no distiller in the sitting: no teacher trained
     (pre,) = list((out / "pretrain").glob("*/last.ckpt"))
@@ -355,6 +355,35 @@ def test_study_estimate_counts_each_pretraining_and_a_variants_own_length(tmp_pa
     preset_ckpt.unlink()
     assert stages_to_run(base, ["prob_kd"], variants, ["0", "1"], out, world) == [
         ("world", 1), ("pretrain", 1), ("teacher", 1), ("distill", 1.0), ("distill", 1.0)]
+
+
+def test_study_estimate_scales_by_the_runs_cached_on_this_machine(tmp_path):
+    """The time printed up front is rescaled by how long this machine took for the runs already
+    cached: the median over finished runs of measured / expected minutes, each run's expected time
+    from its kind and its own steps; resumed runs, unknown variants and unreadable files are left out."""
+    import json
+
+    from radocc.commands.study import STAGE_MINUTES, measured_speed
+
+    variants, _ = load_variants(VARIANTS)
+    assert measured_speed(tmp_path, variants, 1100) is None
+
+    def run(name, minutes, steps=1100, **extra):
+        d = tmp_path / "runs" / f"{name}-s0"
+        d.mkdir(parents=True)
+        meta = {"config": json.dumps({"train": {"max_steps": steps}}), "variant": name, "seed": 0,
+                "train_seconds": minutes * 60, **extra}
+        (d / "run.json").write_text(json.dumps(meta))
+
+    run("baseline", 2.0 * STAGE_MINUTES["baseline"])                  # 2.0x
+    run("prob_kd", 1.5 * STAGE_MINUTES["distill"])                    # 1.5x
+    run("authors_r50", 3.0 * STAGE_MINUTES["distill_authors"] / 2, steps=550)  # 3.0x at half the steps
+    run("baseline_ema", 0.1, resumed_at_step=1000)                    # only its last sitting timed: left out
+    run("no_such_variant", 1.0)
+    (tmp_path / "runs" / "broken-s0").mkdir()
+    (tmp_path / "runs" / "broken-s0" / "run.json").write_text("{not json")
+    ratio, n = measured_speed(tmp_path, variants, 1100)
+    assert n == 3 and abs(ratio - 2.0) < 1e-12
 
 
 def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, capsys):

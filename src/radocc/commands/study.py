@@ -28,10 +28,14 @@ def run(args: argparse.Namespace) -> int:
     variants, groups = ablate.load_variants(args.variants_file)
     names = ablate.variant_names(args.variants, variants, groups)
     seeds = args.seeds.split(",")
-    todo = stages_to_run(load_config(args.config), names, variants, seeds, out, world, args.steps)
+    base = load_config(args.config)
+    todo = stages_to_run(base, names, variants, seeds, out, world, args.steps)
     est = sum(STAGE_MINUTES[k] * n for k, n in todo)
-    print(f"radocc study: {len(names)} variant(s) x {len(seeds)} seed(s) in {out}; about {est:.0f} min on a 2-core CPU "
-          f"for what is not cached ({', '.join(k for k, _ in todo) or 'nothing'})", flush=True)
+    speed = measured_speed(out, variants, base.train.max_steps)
+    here = (f"; the {speed[1]} run(s) cached in {out} took {speed[0]:.2f}x that, so about {est * speed[0]:.0f} min here"
+            if speed and todo else "")
+    print(f"radocc study: {len(names)} variant(s) x {len(seeds)} seed(s) in {out}; about {est:.0f} min on the reference "
+          f"2-core CPU for what is not cached ({', '.join(k for k, _ in todo) or 'nothing'}){here}", flush=True)
     t0 = time.perf_counter()
     if not (world / VERSION / "scene.json").exists():
         p = PRESETS["study"]
@@ -78,6 +82,29 @@ def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out:
     per = base.train.max_steps
     todo += [(_stage_kind(variants[n]), ablate.variant_steps(variants[n], per) / per) for n, _ in runs]
     return todo
+
+
+def measured_speed(out: Path, variants: dict, per: int) -> tuple[float, int] | None:
+    """How much slower than STAGE_MINUTES this machine trains, from the runs cached in OUT/runs: the
+    median over finished runs of a known variant of (train_seconds / 60) / (STAGE_MINUTES of its kind x its
+    steps / ``per``, the preset's steps, as ``stages_to_run`` counts them), with the number of runs it rests on; None where OUT has none. A run resumed
+    from a checkpoint is left out (its ``train_seconds`` covers only the sitting that finished it)."""
+    import json
+    from statistics import median
+
+    ratios = []
+    for path in sorted((Path(out) / "runs").glob("*/run.json")):
+        try:
+            meta = json.loads(path.read_text())
+            cfg = meta["config"]
+            cfg = json.loads(cfg) if isinstance(cfg, str) else cfg
+            steps, secs, name = int(cfg["train"]["max_steps"]), float(meta["train_seconds"]), meta["variant"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if name not in variants or "resumed_at_step" in meta or steps <= 0 or secs <= 0:
+            continue
+        ratios.append(secs / 60 / (STAGE_MINUTES[_stage_kind(variants[name])] * steps / per))
+    return (median(ratios), len(ratios)) if ratios else None
 
 
 def _stage_kind(variant: dict) -> str:
