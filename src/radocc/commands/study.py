@@ -86,9 +86,10 @@ def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out:
 
 def measured_speed(out: Path, variants: dict, per: int) -> tuple[float, int] | None:
     """How much slower than STAGE_MINUTES this machine trains, from the runs cached in OUT/runs: the
-    median over finished runs of a known variant of (train_seconds / 60) / (STAGE_MINUTES of its kind x its
-    steps / ``per``, the preset's steps, as ``stages_to_run`` counts them), with the number of runs it rests on; None where OUT has none. A run resumed
-    from a checkpoint is left out (its ``train_seconds`` covers only the sitting that finished it)."""
+    median over finished runs of a known variant of (train_seconds / 60) / (STAGE_MINUTES of its kind x
+    its steps / ``per``, the preset's steps, as ``stages_to_run`` counts them), with the number of runs
+    it rests on; None where OUT has none. A run resumed from a checkpoint is left out (its
+    ``train_seconds`` covers only the sitting that finished it)."""
     import json
     from statistics import median
 
