@@ -22,5 +22,5 @@ bench: $(VENV)/.installed
 	$(PY) benchmarks/render.py --json benchmarks/results/render.json
 
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
