@@ -96,10 +96,9 @@ def measured_speed(out: Path, variants: dict, per: int) -> tuple[float, int] | N
     ratios = []
     for path in sorted((Path(out) / "runs").glob("*/run.json")):
         try:
-            meta = json.loads(path.read_text())
-            cfg = meta["config"]
-            cfg = json.loads(cfg) if isinstance(cfg, str) else cfg
-            steps, secs, name = int(cfg["train"]["max_steps"]), float(meta["train_seconds"]), meta["variant"]
+            meta = json.loads(path.read_text())  # its "config" is the resolved config as JSON text
+            steps = int(json.loads(meta["config"])["train"]["max_steps"])
+            secs, name = float(meta["train_seconds"]), meta["variant"]
         except (OSError, ValueError, KeyError, TypeError):
             continue
         if name not in variants or "resumed_at_step" in meta or steps <= 0 or secs <= 0:
