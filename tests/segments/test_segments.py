@@ -95,18 +95,38 @@ def test_sam_needs_a_checkpoint_path(tmp_path):
         SamSegmenter(tmp_path / "missing.pth")
 
 
-@pytest.mark.slow
-def test_sam_random_vit_b_on_a_small_image():
-    from segment_anything import sam_model_registry
+def _tiny_sam(img_size: int = 64, dim: int = 32):
+    """A randomly initialised SAM of segment-anything's own modules (the ones its vit_b is made of), at
+    img_size 64 and width 32: the registry's vit_b runs its encoder at 1024 x 1024, ~45 s a call here."""
+    from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer
 
+    enc = ImageEncoderViT(img_size=img_size, patch_size=16, embed_dim=dim, depth=2, num_heads=2, out_chans=dim,
+                          use_rel_pos=True, window_size=2, global_attn_indexes=(1,))
+    prompt = PromptEncoder(embed_dim=dim, image_embedding_size=(img_size // 16, img_size // 16),
+                           input_image_size=(img_size, img_size), mask_in_chans=8)
+    dec = MaskDecoder(transformer_dim=dim, transformer=TwoWayTransformer(depth=2, embedding_dim=dim, num_heads=2, mlp_dim=64),
+                      iou_head_hidden_dim=32)
+    return Sam(enc, prompt, dec, pixel_mean=[123.675, 116.28, 103.53], pixel_std=[58.395, 57.12, 57.375])
+
+
+def test_sam_random_model_on_a_small_image():
     torch.manual_seed(0)
-    model = sam_model_registry["vit_b"](checkpoint=None)
-    seg = SamSegmenter.from_model(model, points_per_side=2, pred_iou_thresh=0.0, stability_score_thresh=0.0,
+    seg = SamSegmenter.from_model(_tiny_sam(), points_per_side=2, pred_iou_thresh=0.0, stability_score_thresh=0.0,
                                   box_nms_thresh=1.0, points_per_batch=4)
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
     out = seg(img)
     assert out.shape == (48, 64) and out.dtype == np.int32
     assert out.min() >= -1 and out.max() < 4 * 3  # at most 3 masks per point, 4 points
+    assert (out >= 0).any()  # with every threshold at 0, some mask is kept
     with pytest.raises(ValueError, match="uint8"):
         seg(img.astype(np.float32))
+
+
+def test_sam_checkpoint_of_another_model_type_is_refused(tmp_path):
+    ckpt = tmp_path / "tiny.pth"
+    torch.save(_tiny_sam().state_dict(), ckpt)
+    with pytest.raises(ValueError, match=r"tiny.pth: does not load as SAM vit_b \(RuntimeError"):
+        SamSegmenter(ckpt, model_type="vit_b")
+    with pytest.raises(ValueError, match="model_type must be one of"):
+        SamSegmenter(ckpt, model_type="vit_s")
