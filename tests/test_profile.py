@@ -28,15 +28,29 @@ def test_profile_measures_presets_side_by_side(tmp_path, capsys):
     assert out.count("top operators (torch.profiler, 3 steps)") == 2 and "Self CPU" in out
 
 
-def test_profile_times_each_preset_at_each_precision(tmp_path, capsys):
+def test_profile_times_each_preset_at_each_precision(tmp_path, capsys, monkeypatch):
+    # the CLI's side by side over presets x precisions, on a stand-in for the timing itself: bfloat16 has no
+    # native kernels on an AVX2 CPU, where one real bf16 profile of even a 16 x 48 preset took ~35 s; the bf16
+    # forward passes themselves are tested in tests/engine/test_precision.py
     from radocc.cli import main
+    from radocc.commands import profile as prof
 
     a = _small(tmp_path, "study")
+    assert main(["profile", "--config", a, "--precision", "16-mixed", "--repeats", "1"]) == 2  # the real one refuses
+    assert "precision must be one of ('32', 'bf16-mixed'), got '16-mixed'" in capsys.readouterr().out
+    calls = []
+
+    def fake(config, repeats, num_rays, threads, precision):
+        calls.append((config, repeats, num_rays, precision))
+        s = {"32": 0.5, "bf16-mixed": 0.2}[precision]
+        return [{"model": m, "train_s": s * k, "infer_s": s, "params_m": 1.0} for k, m in
+                enumerate(("student (baseline)", "teacher", "student + distillation"), 1)]
+
+    monkeypatch.setattr(prof, "profile", fake)
     assert main(["profile", "--config", a, "--precision", "32,bf16-mixed", "--repeats", "1", "--rays", "256", "--json"]) == 0
     out = capsys.readouterr().out
+    assert calls == [(a, 1, 256, "32"), (a, 1, 256, "bf16-mixed")]
     rows = json.loads(out.strip().splitlines()[-1])
     assert list(rows) == [f"{a}@32", f"{a}@bf16-mixed"] and all(len(r) == 3 for r in rows.values())
-    ratio = rows[f"{a}@bf16-mixed"][0]["train_s"] / rows[f"{a}@32"][0]["train_s"]
-    assert f"({ratio:.2f}x {a}@32)" in out
-    assert main(["profile", "--config", a, "--precision", "16-mixed", "--repeats", "1"]) == 2
-    assert "precision must be one of ('32', 'bf16-mixed'), got '16-mixed'" in capsys.readouterr().out
+    assert f"student training step, measured in this run: {a}@32 0.500 s (1.00x {a}@32); {a}@bf16-mixed 0.200 s (0.40x {a}@32)" in out
+    assert f"| Model ({a}@bf16-mixed) |" in out and "| student + distillation | 0.60 | 0.20 | 1.00M |" in out
