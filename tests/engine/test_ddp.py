@@ -65,25 +65,20 @@ def _run_ddp(tmp_path, patch: str = ""):
 
 
 @pytest.mark.slow
-def test_two_process_ddp_training_shards_data_and_keeps_replicas_equal(tmp_path):
-    out, (r0, r1), _ = _run_ddp(tmp_path)
+def test_two_process_ddp_shards_data_keeps_replicas_equal_and_skips_a_nan_on_every_rank(tmp_path):
+    # one 6-step run on 2 gloo processes (each run costs ~50 s here, so sharding, replica equality and the
+    # NaN skip are checked on the same one): rank 1 alone gets a NaN occupancy loss at global step 2
+    out, (r0, r1), stdout = _run_ddp(tmp_path, NAN_ON_RANK1)
     assert r0["world"] == r1["world"] == 2 and r0["backend"] == "gloo"
     assert len(r0["seen"]) == len(r1["seen"]) == 6
     # step s: rank 0 takes stream item 2s, rank 1 item 2s + 1; with 4 training samples each pass of
     # two steps covers all four, so within a pass the ranks never share a sample
     for s in range(0, 6, 2):
         assert len(set(r0["seen"][s : s + 2] + r1["seen"][s : s + 2])) == 4
-    assert r0["params"] == r1["params"]  # DDP all-reduced the gradients: the replicas stayed identical
-    ckpt = torch.load(out / "last.ckpt", weights_only=True)
-    assert ckpt["global_step"] == 6
-
-
-@pytest.mark.slow
-def test_a_nan_loss_on_one_rank_is_skipped_by_every_rank(tmp_path):
-    out, (r0, r1), stdout = _run_ddp(tmp_path, NAN_ON_RANK1)
     # the run finished (a rank-local skip would have left rank 0 waiting in the all-reduce)
     assert torch.load(out / "last.ckpt", weights_only=True)["global_step"] == 6
-    assert r0["params"] == r1["params"]  # both replicas skipped the same step
+    # DDP all-reduced the gradients and both replicas skipped the same step: they stayed identical
+    assert r0["params"] == r1["params"]
     assert all(math.isfinite(p) for p in r0["params"])
     assert stdout.count("non-finite loss") == 1  # rank 1 names the term once
     assert "rank 1, step 2: non-finite loss {'loss_occ': nan}, step skipped on every rank (1 of at most" in stdout
