@@ -66,7 +66,7 @@ def _run_ddp(tmp_path, patch: str = ""):
 
 @pytest.mark.slow
 def test_two_process_ddp_shards_data_keeps_replicas_equal_and_skips_a_nan_on_every_rank(tmp_path):
-    # one 6-step run on 2 gloo processes (each run costs ~50 s here, so sharding, replica equality and the
+    # one 6-step run on 2 gloo processes (each run costs 30-50 s on 2 cores, so sharding, replica equality and the
     # NaN skip are checked on the same one): rank 1 alone gets a NaN occupancy loss at global step 2
     out, (r0, r1), stdout = _run_ddp(tmp_path, NAN_ON_RANK1)
     assert r0["world"] == r1["world"] == 2 and r0["backend"] == "gloo"
