@@ -167,7 +167,7 @@ def recipe_rows(args, student, opt) -> dict:
     cfg = apply_recipe(load_config(str(Path(__file__).resolve().parents[1] / "configs" / "tiny.toml")), args.recipe)
     batch = collate([OccDataset(args.index, "train", data_config(cfg, "distill", segments=cfg.train.lambda_sad > 0),
                                 train=True, seed=0)[(0, 0)]])
-    rays = int((lidar_pixel_maps(batch, (cfg.student.depth_min, cfg.student.depth_max))[0] > 0).sum())
+    rays = int((lidar_pixel_maps(batch, (cfg.student.depth_min, cfg.student.depth_max), cfg.train.render_scale)[0] > 0).sum())
     rd = rendered_distillation(cfg)
     rd.keep_renders = True
     teacher = FusionTeacher(cfg).eval()

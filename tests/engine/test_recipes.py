@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from radocc.engine.module import OccupancyModule, lidar_pixel_maps, oracle_logits, rendered_distillation
+from radocc.engine.module import (OccupancyModule, lidar_pixel_maps, oracle_logits, rendered_distillation,
+                                  segments_on_grid)
 from radocc.engine.run import data_config, load_checkpoint, train
 from radocc.models.config import apply_recipe, load_config, load_recipe, recipe_names
 
@@ -68,6 +69,52 @@ def test_lidar_rays_land_on_returns_and_the_labels_render_the_lidar_depth(world)
     assert (err < 0.1).float().mean() > 0.95  # never behind the surface (the voxel face comes first)
     objects = ((c[hit] >= 1) & (c[hit] <= 10)) | (c[hit] >= 15)
     assert objects.sum() > 100 and err[objects].abs().median() < 0.45, err[objects].abs().median()
+
+
+def test_a_render_scale_draws_the_lidar_rays_on_a_coarse_grid(world):
+    # the authors' Swin-B config renders a quarter of the camera per side: the LiDAR pixel maps, the rays and
+    # the segments are those of the coarse grid
+    from radocc.engine.module import rendered_losses
+    from radocc.ops import ray_depth_scale
+    from radocc.ops.depth import pixel_maps_from_points
+
+    cfg = dataclasses.replace(_cfg(), train=dataclasses.replace(_cfg().train, ray_pixels="lidar", num_rays=0,
+                                                                 render_scale=0.5, lambda_sad=0.0, lambda_kl=0.0))
+    batch = _batch(world, cfg)
+    H, W = batch["images"].shape[-2:]
+    depth, cls = lidar_pixel_maps(batch, (1.0, 45.0), 0.5)
+    hw = (round(H * 0.5), round(W * 0.5))
+    assert depth.shape[-2:] == hw and cls.shape == depth.shape
+    # the same maps as pooling the image's projections into the grid's patches (another code path)
+    pts, lab = batch["lidarseg_points"][0], batch["lidarseg_labels"][0]
+    d2, c2 = pixel_maps_from_points(pts, lab, batch["K"][0], batch["cam2ego"][0], batch["img_aug"][0], batch["bda"][0],
+                                    (H, W), feat_hw=hw)
+    d2 = torch.where((d2 >= 1) & (d2 < 45), d2, torch.zeros_like(d2))
+    assert torch.allclose(depth[0], d2) and torch.equal(cls[0], torch.where(d2 > 0, c2, torch.zeros_like(c2)))
+    full = lidar_pixel_maps(batch, (1.0, 45.0))[0]
+    assert 0 < int((depth > 0).sum()) < int((full > 0).sum())
+    rd = rendered_distillation(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lambda_rdc=1.0)))
+    rd.keep_renders = True
+    labels = oracle_logits(batch["semantics"], 18)
+    rendered_losses(rd, cfg, batch, labels, labels.clone(), torch.Generator().manual_seed(0))
+    rays = rd.last.rays
+    px = rays.pixels.long()
+    assert bool((px[:, 0] < hw[1]).all()) and bool((px[:, 1] < hw[0]).all())
+    at = depth[rays.batch, rays.view, px[:, 1], px[:, 0]]
+    assert len(rays) == int((depth > 0).sum()) and bool((at > 0).all())
+    # each ray passes by the return it holds, within the grid pixel's footprint (twice the image pixel's)
+    p = rays.origins + (at * ray_depth_scale(rays, batch["cam2ego"], batch["bda"]))[:, None] * rays.directions
+    nearest = torch.cdist(p, pts).min(1).values
+    assert bool((nearest <= 0.06 * at).all()), (nearest / at).max()
+    # a grid pixel takes the segment its centre falls in: on a 4 x 6 map of ids, a 2 x 3 grid reads rows 1, 3 and columns 1, 3, 5
+    ids = torch.arange(24).view(1, 1, 4, 6)
+    assert torch.equal(segments_on_grid(ids, (2, 3)), ids[..., [1, 3], :][..., [1, 3, 5]])
+    assert segments_on_grid(ids, (4, 6)) is ids
+    assert apply_recipe(load_config("tiny"), "authors_swinb").train.render_scale == 0.25
+    assert apply_recipe(load_config("tiny"), "authors_r50").train.render_scale == 1.0
+    bad = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, render_scale=0.0))
+    with pytest.raises(ValueError, match=r"render_scale must be in \(0, 1\], got 0.0"):
+        OccupancyModule(bad, "baseline")
 
 
 def test_ray_pixels_lidar_on_a_sample_without_lidar_names_it(world):

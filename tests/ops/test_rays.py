@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from radocc.data.cameras import camera_to_ego, nuscenes_rig
-from radocc.ops import VoxelGrid, generate_rays, ray_aabb_intersect, rays_from_pixels, sample_pixels
+from radocc.ops import VoxelGrid, generate_rays, ray_aabb_intersect, rays_from_pixels, sample_pixels, scale_image_grid
 
 
 def _project(points_ego, K, cam2ego):
@@ -61,6 +61,29 @@ def test_ray_through_augmented_pixel_passes_through_the_point(flip):
     closest = rays.origins + t[:, None] * rays.directions
     assert (closest - target).norm(dim=-1).max() < 1e-3
     assert torch.allclose(t, (pts - T[:3, 3]).norm(dim=-1), atol=1e-3)
+
+
+@pytest.mark.parametrize("scale", [0.25, 0.5])
+def test_a_coarse_render_grid_sees_what_its_pixel_centres_cover_in_the_image(scale):
+    # the ray of grid pixel (u', v') is the image's ray at ((u' + 0.5) W / W', (v' + 0.5) H / H'), with
+    # the image's own augmentation (resize, crop, flip, rotation) and a BEV flip
+    K, T = nuscenes_rig(96, 264)
+    A = _img_aug(1.07, 4.0, True, (10.0, 6.0), 264)[None, None].expand(1, 6, 3, 3)
+    bda = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))[None]
+    Ag, (hg, wg) = scale_image_grid(A, (96, 264), scale)
+    assert (hg, wg) == (round(96 * scale), round(264 * scale)) and Ag.shape == A.shape
+    b, v, pix = sample_pixels(hg * wg * 6, 1, 6, hg, wg)  # every grid pixel of every camera
+    coarse = rays_from_pixels(b, v, pix, K[None], T[None], Ag, bda)
+    fine = rays_from_pixels(b, v, pix * torch.tensor([264 / wg, 96 / hg]), K[None], T[None], A, bda)
+    assert torch.allclose(coarse.directions, fine.directions, atol=1e-6)
+    assert torch.allclose(coarse.origins, fine.origins)
+    # identity at scale 1; out of (0, 1] refused; no img_aug needs the batch shape
+    assert scale_image_grid(A, (96, 264), 1.0) == (A, (96, 264))
+    none, hw = scale_image_grid(None, (96, 264), scale, batch_shape=(1, 6))
+    assert hw == (hg, wg) and torch.allclose(none, torch.diag(torch.tensor([wg / 264, hg / 96, 1.0])).expand(1, 6, 3, 3))
+    for bad in (0.0, -0.5, 1.5):
+        with pytest.raises(ValueError, match=r"render scale must be in \(0, 1\]"):
+            scale_image_grid(A, (96, 264), bad)
 
 
 def test_sample_pixels_count_distinct_and_mask():

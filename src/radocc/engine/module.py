@@ -129,22 +129,44 @@ def depth_targets(batch: dict, student_cfg, feat_hw: tuple[int, int]) -> Tensor:
 RAY_PIXELS = ("all", "lidar")
 
 
-def lidar_pixel_maps(batch: dict, depth_range: tuple[float, float]) -> tuple[Tensor, Tensor]:
-    """Per pixel of every augmented image, the z-depth and lidarseg class of the nearest keyframe LiDAR
-    return (the rays' own ``img_aug`` / ``bda``): the authors' ``render_gt_depth`` and ``img_semantic``.
+def render_grid(batch: dict, scale: float) -> tuple[Tensor, tuple[int, int]]:
+    """The batch's render grid (``[train] render_scale``): (B, N, 3, 3) original-image -> grid pixels
+    and the grid's (H', W'); ``scale = 1`` is the augmented images' own pixels."""
+    from radocc.ops.rays import scale_image_grid
+
+    return scale_image_grid(batch["img_aug"], tuple(batch["images"].shape[-2:]), scale)
+
+
+def segments_on_grid(segments: Tensor, hw: tuple[int, int]) -> Tensor:
+    """(..., H, W) segment maps -> (..., H', W'): each pixel of the render grid takes the segment of the
+    image pixel its centre falls in (exact for any ids; the maps unchanged when (H', W') = (H, W))."""
+    H, W = segments.shape[-2:]
+    if (H, W) == tuple(hw):
+        return segments
+    rows = ((torch.arange(hw[0], device=segments.device) + 0.5) * (H / hw[0])).long()
+    cols = ((torch.arange(hw[1], device=segments.device) + 0.5) * (W / hw[1])).long()
+    return segments[..., rows[:, None], cols]
+
+
+def lidar_pixel_maps(batch: dict, depth_range: tuple[float, float], render_scale: float = 1.0) -> tuple[Tensor, Tensor]:
+    """Per pixel of every augmented image (or of its render grid), the z-depth and lidarseg class of the
+    nearest keyframe LiDAR return (the rays' own ``img_aug`` / ``bda``): the authors' ``render_gt_depth``
+    and ``img_semantic``.
 
     Args:
         batch: a collated batch with ``points`` (keyframe returns: time lag 0) and, when the sample has
             them, ``lidarseg_points`` / ``lidarseg_labels`` (the keyframe sweep, 16 classes, 0 = ignore).
         depth_range: [min, max) z-depth a return must have (the authors: BEVDet's 1-45 m).
+        render_scale: the grid per side as a fraction of the images (:func:`render_grid`).
     Returns:
-        depth: (B, N, H, W) metres, 0 where no return in range; cls: (B, N, H, W) int64 1..16, 0 = none.
+        depth: (B, N, H', W') metres, 0 where no return in range; cls: (B, N, H', W') int64 1..16,
+        0 = none; (H', W') the images' size at ``render_scale = 1``.
     Raises:
         ValueError naming the sample when a sample has no LiDAR return in range in any camera.
     """
     from radocc.ops.depth import pixel_maps_from_points
 
-    image_hw = tuple(batch["images"].shape[-2:])
+    img_aug, image_hw = render_grid(batch, render_scale)
     depths, classes = [], []
     for i in range(batch["images"].shape[0]):
         if "lidarseg_points" in batch:
@@ -157,7 +179,7 @@ def lidar_pixel_maps(batch: dict, depth_range: tuple[float, float]) -> tuple[Ten
             pts, lab = torch.zeros(0, 3), torch.zeros(0, dtype=torch.long)
         dev = batch["K"].device
         d, c = pixel_maps_from_points(pts.to(dev, batch["K"].dtype), lab.to(dev), batch["K"][i], batch["cam2ego"][i],
-                                      batch["img_aug"][i], batch["bda"][i], image_hw)
+                                      img_aug[i], batch["bda"][i], image_hw)
         ok = (d >= depth_range[0]) & (d < depth_range[1])
         if not ok.any():
             token = batch["token"][i] if "token" in batch else f"#{i}"
@@ -221,6 +243,8 @@ class OccupancyModule(L.LightningModule):
         check_precision(t.precision)
         if t.ray_pixels not in RAY_PIXELS:
             raise ValueError(f"[train] ray_pixels must be one of {RAY_PIXELS}, got {t.ray_pixels!r}")
+        if not 0.0 < t.render_scale <= 1.0:
+            raise ValueError(f"[train] render_scale must be in (0, 1], got {t.render_scale}")
         if stage == "distill":
             if teacher is None:
                 raise ValueError("stage 'distill' needs a trained teacher (--teacher CKPT)")
@@ -403,11 +427,13 @@ def rendered_losses(distill: RenderedDistillation, cfg: ModelConfig, batch: dict
     t, s = cfg.train, cfg.student
     lidar_depth = lidar_class = mask = None
     if t.ray_pixels == "lidar" or distill.lambda_render_depth > 0 or distill.lambda_render_sem > 0:
-        lidar_depth, lidar_class = lidar_pixel_maps(batch, (s.depth_min, s.depth_max))
+        lidar_depth, lidar_class = lidar_pixel_maps(batch, (s.depth_min, s.depth_max), t.render_scale)
         mask = lidar_depth > 0 if t.ray_pixels == "lidar" else None
-    return distill(teacher_logits, student_logits, batch["K"], batch["cam2ego"], tuple(batch["images"].shape[-2:]),
-                   batch["img_aug"], batch["bda"], segments=batch.get("segments"), pixel_mask=mask,
-                   generator=generator, lidar_depth=lidar_depth, lidar_class=lidar_class)
+    img_aug, hw = render_grid(batch, t.render_scale)
+    segments = batch.get("segments")
+    return distill(teacher_logits, student_logits, batch["K"], batch["cam2ego"], hw, img_aug, batch["bda"],
+                   segments=None if segments is None else segments_on_grid(segments, hw), pixel_mask=mask, generator=generator, lidar_depth=lidar_depth,
+                   lidar_class=lidar_class)
 
 
 def oracle_logits(labels: Tensor, num_classes: int, margin: float = 10.0) -> Tensor:

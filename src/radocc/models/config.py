@@ -277,6 +277,14 @@ class TrainConfig:
     """Pixels rays are drawn from: ``all`` (the paper's text: any pixel, sky included) or ``lidar``
     (the authors' code: only pixels where a keyframe LiDAR return projects at 1-45 m z-depth, in the
     augmented image, through the same ``img_aug`` / ``bda`` as the rays)."""
+    render_scale: float = 1.0
+    """The render grid per side as a fraction of the training images, in (0, 1]: rays (and, with
+    ``ray_pixels = "lidar"``, the LiDAR pixels) are the centres of a ``(round(H s), round(W s))`` grid
+    over each augmented image. 1 = every image pixel (the paper's text; the authors' R50 configs, whose
+    ``render_size`` is their input size). The authors' Swin-B config renders 225 x 400, a quarter of
+    the 900 x 1600 camera per side: ``configs/recipes/authors_swinb.toml`` sets 0.25 (the ``study``
+    preset takes the synthetic world's cameras at their own size, so there a quarter of the image is a
+    quarter of the camera)."""
     sampler: str = "voxel"
     """Samples of the rendered rays: ``voxel`` (exact traversal), ``uniform`` (Alg. 1, 0.2 m midpoints
     inside the box) or ``fixed`` (the authors' code: the same N samples on every ray, at z-depth steps

@@ -23,6 +23,7 @@ __all__ = [
     "sample_pixels",
     "rays_from_pixels",
     "ray_aabb_intersect",
+    "scale_image_grid",
 ]
 
 
@@ -220,6 +221,41 @@ def rays_from_pixels(
         None if bda is None else bda[batch],
     )
     return Rays(o, d, batch, view, pixels)
+
+
+def scale_image_grid(img_aug: Tensor | None, image_hw: tuple[int, int], scale: float,
+                     batch_shape: tuple[int, int] | None = None) -> tuple[Tensor | None, tuple[int, int]]:
+    """A coarser pixel grid over the same (augmented) images, for rendering at a lower resolution.
+
+    The grid has ``(round(H * scale), round(W * scale))`` pixels (at least 1 each) spanning the whole
+    image; its pixel (u', v') is the image region around ``((u' + 0.5) W / W', (v' + 0.5) H / H')``.
+    Rays, LiDAR pixel maps and masks made with the returned ``img_aug`` and size are those of the
+    coarse grid (the authors' ``render_size``: their Swin-B config renders a quarter of the camera per
+    side). ``scale = 1`` returns the inputs unchanged.
+
+    Args:
+        img_aug: (B, N, 3, 3) original-image -> augmented-image pixels, or None (identity).
+        image_hw: (H, W) of the augmented images.
+        scale: grid size per side as a fraction of the image, in (0, 1].
+        batch_shape: (B, N), needed only when ``img_aug`` is None and ``scale != 1``.
+    Returns:
+        img_aug: (B, N, 3, 3) original-image -> grid pixels (a new tensor unless ``scale == 1``);
+        (H', W'): the grid's size.
+    Raises:
+        ValueError if ``scale`` is not in (0, 1].
+    """
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"render scale must be in (0, 1], got {scale}")
+    if scale == 1.0:
+        return img_aug, tuple(image_hw)
+    h, w = image_hw
+    hs, ws = max(1, round(h * scale)), max(1, round(w * scale))
+    if img_aug is None:
+        if batch_shape is None:
+            raise ValueError("scale_image_grid: img_aug None needs batch_shape (B, N)")
+        img_aug = torch.eye(3).expand(*batch_shape, 3, 3)
+    s = torch.diag(torch.tensor([ws / w, hs / h, 1.0], dtype=img_aug.dtype, device=img_aug.device))
+    return s @ img_aug, (hs, ws)
 
 
 def ray_depth_scale(rays: Rays, cam2ego: Tensor, bda: Tensor | None = None) -> Tensor:
