@@ -432,8 +432,8 @@ def rendered_losses(distill: RenderedDistillation, cfg: ModelConfig, batch: dict
     img_aug, hw = render_grid(batch, t.render_scale)
     segments = batch.get("segments")
     return distill(teacher_logits, student_logits, batch["K"], batch["cam2ego"], hw, img_aug, batch["bda"],
-                   segments=None if segments is None else segments_on_grid(segments, hw), pixel_mask=mask, generator=generator, lidar_depth=lidar_depth,
-                   lidar_class=lidar_class)
+                   segments=None if segments is None else segments_on_grid(segments, hw), pixel_mask=mask,
+                   generator=generator, lidar_depth=lidar_depth, lidar_class=lidar_class)
 
 
 def oracle_logits(labels: Tensor, num_classes: int, margin: float = 10.0) -> Tensor:
