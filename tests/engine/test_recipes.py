@@ -106,7 +106,8 @@ def test_a_render_scale_draws_the_lidar_rays_on_a_coarse_grid(world):
     p = rays.origins + (at * ray_depth_scale(rays, batch["cam2ego"], batch["bda"]))[:, None] * rays.directions
     nearest = torch.cdist(p, pts).min(1).values
     assert bool((nearest <= 0.06 * at).all()), (nearest / at).max()
-    # a grid pixel takes the segment its centre falls in: on a 4 x 6 map of ids, a 2 x 3 grid reads rows 1, 3 and columns 1, 3, 5
+    # a grid pixel takes the segment its centre falls in: on a 4 x 6 map of ids, a 2 x 3 grid reads rows 1, 3 and
+    # columns 1, 3, 5
     ids = torch.arange(24).view(1, 1, 4, 6)
     assert torch.equal(segments_on_grid(ids, (2, 3)), ids[..., [1, 3], :][..., [1, 3, 5]])
     assert segments_on_grid(ids, (4, 6)) is ids

@@ -80,7 +80,8 @@ def test_a_coarse_render_grid_sees_what_its_pixel_centres_cover_in_the_image(sca
     # identity at scale 1; out of (0, 1] refused; no img_aug needs the batch shape
     assert scale_image_grid(A, (96, 264), 1.0) == (A, (96, 264))
     none, hw = scale_image_grid(None, (96, 264), scale, batch_shape=(1, 6))
-    assert hw == (hg, wg) and torch.allclose(none, torch.diag(torch.tensor([wg / 264, hg / 96, 1.0])).expand(1, 6, 3, 3))
+    assert hw == (hg, wg)
+    assert torch.allclose(none, torch.diag(torch.tensor([wg / 264, hg / 96, 1.0])).expand(1, 6, 3, 3))
     for bad in (0.0, -0.5, 1.5):
         with pytest.raises(ValueError, match=r"render scale must be in \(0, 1\]"):
             scale_image_grid(A, (96, 264), bad)
