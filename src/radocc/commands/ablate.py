@@ -135,6 +135,10 @@ PRETRAIN_FIELDS = ("backbone", "backbone_weights", "image_size", "neck_channels"
 _ADDED_LATER = {"neck_stride": 16}
 """Fields added to PRETRAIN_FIELDS after pretrainings were cached: at these values they stay out of
 the hash, so those pretrainings (and the runs that use them) stay cached."""
+LIFT_PRETRAIN_FIELDS = ("depth_step", "depth_blocks", "depth_aspp", "context_channels", "lift_upsample")
+"""The [student] fields a pretraining with a lift depth head ([pretrain] lift_depth_weight > 0) also depends on."""
+_PRETRAIN_ADDED_LATER = {"lift_depth_weight": 0.0}
+"""[pretrain] fields added after pretrainings were cached: at these values they stay out of the hash."""
 
 
 def pretrain_config(base, variant: dict):
@@ -151,8 +155,10 @@ def pretrain_config(base, variant: dict):
     pre = _build(PretrainConfig, {**dataclasses.asdict(base.pretrain), **over}, "variant pretrain")
     cfg = dataclasses.replace(base, student=_build(StudentConfig, student, "variant"), pretrain=pre)
     fields = {f: student[f] for f in PRETRAIN_FIELDS if _ADDED_LATER.get(f, object()) != student[f]}
-    key = json.dumps({"student": fields, "pretrain": dataclasses.asdict(pre)},
-                     sort_keys=True)
+    if pre.lift_depth_weight > 0:
+        fields.update({f: student[f] for f in LIFT_PRETRAIN_FIELDS})
+    table = {k: v for k, v in dataclasses.asdict(pre).items() if _PRETRAIN_ADDED_LATER.get(k, object()) != v}
+    key = json.dumps({"student": fields, "pretrain": table}, sort_keys=True)
     return cfg, hashlib.sha1(key.encode()).hexdigest()[:10]
 
 

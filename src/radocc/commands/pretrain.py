@@ -19,6 +19,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, steps=args.steps))
     if args.depth_weight is not None:
         cfg = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, depth_weight=args.depth_weight))
+    if args.lift_depth_weight is not None:
+        cfg = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, lift_depth_weight=args.lift_depth_weight))
     out = Path(args.out)
     last = out / "last.ckpt"
     t0 = time.perf_counter()
@@ -34,6 +36,9 @@ def run(args: argparse.Namespace) -> int:
         (out / "pretrain_eval.json").write_text(json.dumps(res, indent=1))
         print(f"pixel mIoU on {res['split']} ({res['images']} images): {res['miou']:.2f}, "
               f"pixel accuracy {res['pixel_acc']:.2f}")
+        if "lift_depth_within_1m" in res:
+            print(f"lift depth on {res['split']}: argmax within 1 m of the nearest surface at "
+                  f"{res['lift_depth_within_1m']:.1f}% of {res['lift_depth_pixels']} feature pixels")
     print(f'use it with [student] pretrained = "{last}" (and [teacher] pretrained for the teacher\'s cameras)')
     return 0
 
@@ -46,6 +51,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="folder for last.ckpt, logs and pretrain_eval.json")
     p.add_argument("--steps", type=int, default=None, help="override [pretrain] steps")
     p.add_argument("--depth-weight", type=float, default=None, help="override [pretrain] depth_weight (0 = no depth head)")
+    p.add_argument("--lift-depth-weight", type=float, default=None,
+                   help="override [pretrain] lift_depth_weight (0 = no lift depth head)")
     p.add_argument("--resume", action="store_true", help="continue OUT/last.ckpt")
     p.add_argument("--split", default="val", help="split to report pixel mIoU on")
     p.add_argument("--no-eval", action="store_true")

@@ -49,7 +49,8 @@ def check_pretrain_labels(index: str | Path | dict, split: str = "train", depth:
                                         f"`radocc synth` writes (instances/CAM_*/<image>.npy) for every training image")
             if depth and not dep.exists():
                 raise FileNotFoundError(f"{dep} is missing: the depth head needs the z-depth maps that `radocc synth` "
-                                        f"writes (depth/CAM_*/<image>.npy); or set [pretrain] depth_weight = 0")
+                                        f"writes (depth/CAM_*/<image>.npy); or set [pretrain] depth_weight "
+                                        f"and lift_depth_weight to 0")
 
 
 class ImageSegDataset(Dataset):

@@ -1,6 +1,6 @@
 """``radocc pretrain``: the student's image backbone + neck trained on 2D semantic segmentation (and
-optionally z-depth) of the training split's camera images, with Lightning; resumable, and the
-checkpoint holds its resolved config."""
+optionally z-depth, and the student's lift depth) of the training split's camera images, with Lightning;
+resumable, and the checkpoint holds its resolved config."""
 from __future__ import annotations
 
 import dataclasses
@@ -15,15 +15,49 @@ from torch.utils.data import DataLoader
 
 from radocc.data.pretrain import IGNORE, ImageSegDataset, check_pretrain_labels
 from radocc.models import ModelConfig
-from radocc.models.pretrain import SegmentationNet
+from radocc.models.pretrain import SegmentationNet, check_lift_pretrainable
+
+
+def lift_depth_targets(depth: Tensor, feat_hw: tuple[int, int], depth_min: float, depth_max: float,
+                       depth_step: float) -> Tensor:
+    """Per feature pixel of the lift, the depth bin of the nearest surface in its patch of a z-depth map,
+    as :func:`radocc.engine.module.depth_targets` takes the nearest LiDAR return in it.
+
+    Args:
+        depth: (B, H, W) z-depth in metres (inf = sky, 0 = outside the image, as :class:`ImageSegDataset`).
+        feat_hw: (h, w) of the lift's features; each takes the (ceil(H / h), ceil(W / w)) patch at its place
+            (the last row / column of patches may be cut by the image's edge).
+    Returns:
+        (B, h, w) int64 bins of ``arange(depth_min, depth_max, depth_step)``; -1 where no pixel of the patch
+        has a surface in that range.
+    """
+    from radocc.ops.depth import depth_bin_index
+
+    h, w = feat_hw
+    kh, kw = -(-depth.shape[-2] // h), -(-depth.shape[-1] // w)
+    inside = (depth >= depth_min) & (depth < depth_max)
+    near = -F.max_pool2d(-torch.where(inside, depth, torch.inf)[:, None], (kh, kw), ceil_mode=True)[:, 0]
+    if tuple(near.shape[-2:]) != (h, w):
+        raise ValueError(f"a {tuple(depth.shape[-2:])} depth map does not tile into the lift's {feat_hw} feature pixels")
+    return depth_bin_index(torch.where(torch.isfinite(near), near, 0.0), depth_min, depth_max, depth_step)
 
 
 def pretrain_loss(out: dict[str, Tensor], batch: dict[str, Tensor], depth_range: tuple[float, float],
-                  depth_weight: float) -> dict[str, Tensor]:
+                  depth_weight: float, lift_depth_weight: float = 0.0, depth_step: float | None = None
+                  ) -> dict[str, Tensor]:
     """``loss_seg``: cross-entropy over the pixels inside the image (label != -1); with a depth head,
     ``loss_depth``: L1 between predicted and true log z-depth at the pixels whose surface lies within
-    ``depth_range`` (the student's depth bins), times ``depth_weight``; ``loss``: their sum."""
+    ``depth_range`` (the student's depth bins), times ``depth_weight``; with a lift depth head,
+    ``loss_lift_depth``: the student's depth loss (:func:`radocc.engine.module.depth_loss`) of its depth
+    distribution against :func:`lift_depth_targets` (bins of ``depth_step``), times ``lift_depth_weight``;
+    ``loss``: their sum."""
     losses = {"loss_seg": F.cross_entropy(out["logits"], batch["classes"], ignore_index=IGNORE)}
+    if "lift_depth" in out and lift_depth_weight > 0:
+        from radocc.engine.module import depth_loss
+
+        probs = out["lift_depth"]
+        bins = lift_depth_targets(batch["depth"], tuple(probs.shape[-2:]), *depth_range, depth_step)
+        losses["loss_lift_depth"] = lift_depth_weight * depth_loss(probs[:, None], bins[:, None])
     if "log_depth" in out and depth_weight > 0:
         d = batch["depth"]
         m = (d >= depth_range[0]) & (d <= depth_range[1])
@@ -49,11 +83,12 @@ class PretrainModule(L.LightningModule):
         super().__init__()
         self.cfg = cfg
         self.save_hyperparameters({"config": dataclasses.asdict(cfg), "stage": "pretrain"})
-        self.model = SegmentationNet(cfg, depth=cfg.pretrain.depth_weight > 0)
+        self.model = SegmentationNet(cfg, depth=cfg.pretrain.depth_weight > 0, lift_depth=cfg.pretrain.lift_depth_weight > 0)
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         s, p = self.cfg.student, self.cfg.pretrain
-        losses = pretrain_loss(self.model(batch["image"]), batch, (s.depth_min, s.depth_max), p.depth_weight)
+        losses = pretrain_loss(self.model(batch["image"]), batch, (s.depth_min, s.depth_max), p.depth_weight,
+                               p.lift_depth_weight, s.depth_step)
         if not torch.isfinite(losses["loss"]):
             raise FloatingPointError(f"non-finite pretraining loss at step {self.global_step}: "
                                      f"{ {k: float(v.detach()) for k, v in losses.items()} }")
@@ -86,12 +121,18 @@ def pretrain(cfg: ModelConfig, index: str | Path | dict, out: str | Path, resume
         cfg = dataclasses.replace(cfg, pretrain=p)
     if p.steps < 1 or p.batch_size < 1:
         raise ValueError(f"[pretrain] steps and batch_size must be >= 1, got {p.steps} and {p.batch_size}")
+    if p.depth_weight < 0 or p.lift_depth_weight < 0:
+        raise ValueError(f"[pretrain] depth_weight and lift_depth_weight must be >= 0, got {p.depth_weight} and "
+                         f"{p.lift_depth_weight}")
+    depth = p.depth_weight > 0 or p.lift_depth_weight > 0
+    if p.lift_depth_weight > 0:
+        check_lift_pretrainable(cfg.student)
     idx = load_index(index) if not isinstance(index, dict) else index
-    check_pretrain_labels(idx, "train", depth=p.depth_weight > 0)
+    check_pretrain_labels(idx, "train", depth=depth)
     out = Path(out)
     L.seed_everything(p.seed, workers=True)
     ds = ImageSegDataset(idx, "train", tuple(cfg.student.image_size), train=p.augment, seed=p.seed,
-                         sky=cfg.student.num_classes - 1, depth=p.depth_weight > 0)
+                         sky=cfg.student.num_classes - 1, depth=depth)
     module = PretrainModule(cfg)
     last = out / "last.ckpt"
     start = 0
@@ -114,7 +155,9 @@ def pretrain(cfg: ModelConfig, index: str | Path | dict, out: str | Path, resume
 @torch.no_grad()
 def evaluate_pretrain(ckpt: str | Path, index: str | Path | dict, split: str = "val", progress: bool = True) -> dict:
     """Pixel IoU per class (Occ3D classes 0-16 and sky) of a pretraining checkpoint over a split's
-    camera images at the preset's input size (no augmentation); mIoU over the classes present."""
+    camera images at the preset's input size (no augmentation); mIoU over the classes present. With a
+    lift depth head also ``lift_depth_within_1m``: the share (%) of the feature pixels with a surface in
+    range whose most likely bin lies within 1 m of :func:`lift_depth_targets`' (``lift_depth_pixels`` of them)."""
     from tqdm import tqdm
 
     from radocc.data.index import load_index
@@ -124,21 +167,33 @@ def evaluate_pretrain(ckpt: str | Path, index: str | Path | dict, split: str = "
 
     config, state = pretrained_state(ckpt, parts=None)
     cfg = _build(ModelConfig, _tuples_to_lists(config), f"{ckpt}:config")
-    net = SegmentationNet(cfg, depth=cfg.pretrain.depth_weight > 0)
+    net = SegmentationNet(cfg, depth=cfg.pretrain.depth_weight > 0, lift_depth=cfg.pretrain.lift_depth_weight > 0)
     net.load_state_dict(state)
     net.eval()
     idx = load_index(index) if not isinstance(index, dict) else index
-    ds = ImageSegDataset(idx, split, tuple(cfg.student.image_size), sky=cfg.student.num_classes - 1)
-    n = cfg.student.num_classes
+    lift = net.view is not None
+    ds = ImageSegDataset(idx, split, tuple(cfg.student.image_size), sky=cfg.student.num_classes - 1, depth=lift)
+    n, s = cfg.student.num_classes, cfg.student
     conf = torch.zeros(n, n, dtype=torch.long)
+    near = pixels = 0
     for i in tqdm(range(len(ds)), desc=f"pretrain eval {split}", disable=not progress):
         item = ds[i]
-        pred = net(item["image"][None])["logits"][0].argmax(0)
+        out = net(item["image"][None])
+        pred = out["logits"][0].argmax(0)
         m = item["classes"] >= 0
         conf += torch.bincount(item["classes"][m] * n + pred[m], minlength=n * n).view(n, n)
+        if lift:
+            bins = lift_depth_targets(item["depth"][None], tuple(out["lift_depth"].shape[-2:]), s.depth_min,
+                                      s.depth_max, s.depth_step)
+            has = bins >= 0
+            off = (out["lift_depth"].argmax(1) - bins).abs()[has].double() * s.depth_step
+            near, pixels = near + int((off <= 1.0).sum()), pixels + int(has.sum())
     tp = conf.diag().double()
     union = conf.sum(0).double() + conf.sum(1).double() - tp
     present = conf.sum(1) > 0
     iou = torch.where(union > 0, tp / union.clamp(min=1) * 100, torch.nan)
-    return {"split": split, "images": len(ds), "miou": float(iou[present].mean()), "iou": iou.tolist(),
-            "pixel_acc": float(tp.sum() / conf.sum().clamp(min=1) * 100)}
+    res = {"split": split, "images": len(ds), "miou": float(iou[present].mean()), "iou": iou.tolist(),
+           "pixel_acc": float(tp.sum() / conf.sum().clamp(min=1) * 100)}
+    if lift:
+        res.update(lift_depth_within_1m=100.0 * near / max(1, pixels), lift_depth_pixels=pixels)
+    return res

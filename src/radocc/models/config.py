@@ -198,6 +198,13 @@ class PretrainConfig:
     depth_weight: float = 0.0
     """Weight of the auxiliary depth head's loss: L1 of log z-depth at pixels with a surface within
     the student's depth range; 0 = segmentation only."""
+    lift_depth_weight: float = 0.0
+    """Weight of the lift depth head: the student's own depth path (the ``view`` of
+    :func:`radocc.models.student.lift_from_config`, on the neck's features) trained with the student's
+    depth loss (BEVDet's BCE over the depth bins) against the bin of the nearest surface in each feature
+    pixel's patch of the ``depth/`` map; the student and the teacher's camera branch then start their
+    lift from it, as BEVDet-occ students start from a checkpoint whose DepthNet is trained. 0 = no such
+    head (the checkpoint holds the backbone + neck only)."""
     augment: bool = True
     """The student's image augmentations (scale, crop, flip, rotation) on each drawn image."""
     checkpoint_every: int = 100

@@ -13,6 +13,18 @@ from radocc.models.layers import FPNNeck, ImageBackbone, load_checkpoint_file, s
 
 PRETRAINED_PARTS = ("backbone", "neck")
 """The submodules a pretraining checkpoint hands to a student (``CameraStudent.backbone`` / ``.neck``)."""
+LIFT_PART = "view"
+"""The submodule a pretraining with a lift depth head (``[pretrain] lift_depth_weight``) also hands over
+(``CameraStudent.view``), to each model that has one."""
+
+
+def check_lift_pretrainable(s) -> None:
+    """Refuse a [student] table (:class:`~radocc.models.config.StudentConfig`) whose lift ``radocc pretrain``
+    cannot train from single images: a stereo lift needs the previous keyframe, a camera-aware one the
+    camera's geometry."""
+    if s.stereo or s.camera_aware:
+        raise ValueError("[pretrain] lift_depth_weight > 0 pretrains the lift from single images: not with "
+                         "[student] stereo or camera_aware")
 
 
 class SegmentationNet(nn.Module):
@@ -20,10 +32,17 @@ class SegmentationNet(nn.Module):
     key) and a head on the neck's features (stride ``neck_stride``): 3x3 conv, BN, ReLU, then 1x1 to ``num_classes`` class
     logits (+ 1 log-depth channel when ``depth``), upsampled bilinearly to the input size.
 
-    ``forward(images (B, 3, H, W))`` -> ``{"logits": (B, num_classes, H, W)[, "log_depth": (B, H, W)]}``.
+    ``lift_depth=True`` adds the student's lift (``view``, :func:`~radocc.models.student.lift_from_config`) on
+    the neck's features, upsampled by ``[student] lift_upsample`` as the student's are; only its depth
+    distribution is used. Refused for a stereo or camera-aware lift, whose depth needs a previous frame or
+    the camera's geometry.
+
+    ``forward(images (B, 3, H, W))`` -> ``{"logits": (B, num_classes, H, W)[, "log_depth": (B, H, W)]
+    [, "lift_depth": (B, D, h, w)]}``, the last the lift's softmax over its D depth bins at the lift's
+    feature size (h, w).
     """
 
-    def __init__(self, cfg: ModelConfig, depth: bool = False) -> None:
+    def __init__(self, cfg: ModelConfig, depth: bool = False, lift_depth: bool = False) -> None:
         super().__init__()
         s, p = cfg.student, cfg.pretrain
         self.backbone = ImageBackbone.for_student(s, frozen=False)  # pretraining trains every stage
@@ -32,13 +51,23 @@ class SegmentationNet(nn.Module):
         self.head = nn.Sequential(nn.Conv2d(s.neck_channels, p.head_channels, 3, padding=1, bias=False),
                                   nn.BatchNorm2d(p.head_channels), nn.ReLU(inplace=True),
                                   nn.Conv2d(p.head_channels, s.num_classes + int(depth), 1))
+        self.view, self.lift_upsample = None, s.lift_upsample
+        if lift_depth:
+            check_lift_pretrainable(s)
+            from radocc.models.student import lift_from_config
+
+            self.view = lift_from_config(s, cfg.grid.build())
 
     def forward(self, images: Tensor) -> dict[str, Tensor]:
-        y = self.head(self.neck(*self.backbone(images)))
-        y = F.interpolate(y, size=images.shape[-2:], mode="bilinear", align_corners=False)
+        f = self.neck(*self.backbone(images))
+        y = F.interpolate(self.head(f), size=images.shape[-2:], mode="bilinear", align_corners=False)
         out = {"logits": y[:, : self.num_classes]}
         if self.depth:
             out["log_depth"] = y[:, self.num_classes]
+        if self.view is not None:
+            if self.lift_upsample > 1:
+                f = F.interpolate(f, scale_factor=self.lift_upsample, mode="bilinear", align_corners=False)
+            out["lift_depth"] = self.view.lift(f)[0]
         return out
 
 
@@ -58,12 +87,19 @@ def pretrained_state(path: str | Path, parts: tuple[str, ...] | None = PRETRAINE
 
 def load_pretrained(model: nn.Module, path: str | Path, where: str = "student") -> None:
     """Load a pretraining checkpoint's backbone + neck into ``model`` (a ``CameraStudent``, or a
-    teacher's ``.camera``). Refused, listing the first differing keys and shapes, unless every key of
-    the model's backbone and neck is in the checkpoint with the same shape and nothing is left over."""
-    _, state = pretrained_state(path)
-    own = {k: v for k, v in model.state_dict().items() if k.split(".", 1)[0] in PRETRAINED_PARTS}
-    parts = state_mismatches(own, state, where, limit=5)
-    if parts:
-        raise ValueError(f"{path}: its backbone does not match the {where}'s (pretrain with this preset's [student] "
-                         f"backbone and neck_channels):\n  " + "\n  ".join(parts))
+    teacher's ``.camera``), and its lift (``view``) when both the checkpoint and the model have one.
+    Refused, listing the first differing keys and shapes, unless every key of those parts of the model
+    is in the checkpoint with the same shape and nothing is left over."""
+    _, state = pretrained_state(path, PRETRAINED_PARTS + (LIFT_PART,))
+    parts = PRETRAINED_PARTS
+    if any(k.startswith(LIFT_PART + ".") for k in state) and isinstance(getattr(model, LIFT_PART, None), nn.Module):
+        parts = parts + (LIFT_PART,)
+    state = {k: v for k, v in state.items() if k.split(".", 1)[0] in parts}
+    own = {k: v for k, v in model.state_dict().items() if k.split(".", 1)[0] in parts}
+    parts_text = state_mismatches(own, state, where, limit=5)
+    if parts_text:
+        what = "backbone and lift do" if LIFT_PART in parts else "backbone does"
+        raise ValueError(f"{path}: its {what} not match the {where}'s (pretrain with this preset's [student] "
+                         f"backbone and neck_channels{', and its lift fields' if LIFT_PART in parts else ''}):\n  "
+                         + "\n  ".join(parts_text))
     model.load_state_dict(state, strict=False)

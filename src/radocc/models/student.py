@@ -215,6 +215,15 @@ def lift_feature_shape(image_hw: tuple[int, int], lift_upsample: int = 1, stride
     return -(-h // stride) * lift_upsample, -(-w // stride) * lift_upsample
 
 
+def lift_from_config(s, grid: VoxelGrid, match_channels: int | None = None) -> LSSViewTransform:
+    """The :class:`LSSViewTransform` of a [student] table ``s`` (a :class:`~radocc.models.config.StudentConfig`)
+    on the neck's features: the student's ``view``, and the lift depth head of ``radocc pretrain``
+    (``[pretrain] lift_depth_weight``), so the weights of the one load into the other key for key."""
+    depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
+    return LSSViewTransform(s.neck_channels, s.context_channels, depths, grid, s.depth_blocks, s.lift_evidence,
+                            s.depth_aspp, s.stereo, match_channels, s.camera_aware)
+
+
 class CameraStudent(nn.Module):
     """Camera-only occupancy model. ``forward`` takes images and camera geometry only (no LiDAR).
 
@@ -233,7 +242,6 @@ class CameraStudent(nn.Module):
         self.feature_stride = s.neck_stride
         self.backbone = ImageBackbone.for_student(s, frozen=frozen)
         self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
-        depths = torch.arange(s.depth_min, s.depth_max, s.depth_step)
         if s.depth_blocks < 0:
             raise ValueError(f"[student] depth_blocks must be >= 0, got {s.depth_blocks}")
         if s.stereo and s.history:
@@ -244,9 +252,7 @@ class CameraStudent(nn.Module):
         self.stereo_c2 = s.stereo and s.stereo_features == "c2"
         if self.stereo_c2 and self.backbone.c2_channels is None:
             raise ValueError("[student] stereo_features = 'c2' needs a ResNet backbone")
-        self.view = LSSViewTransform(s.neck_channels, s.context_channels, depths, self.grid, s.depth_blocks,
-                                    s.lift_evidence, s.depth_aspp, s.stereo,
-                                    self.backbone.c2_channels if self.stereo_c2 else None, s.camera_aware)
+        self.view = lift_from_config(s, self.grid, self.backbone.c2_channels if self.stereo_c2 else None)
         self.history, self.depth_oracle, self.stereo = s.history, s.depth_oracle, s.stereo
         if s.lift_upsample < 1:
             raise ValueError(f"[student] lift_upsample must be >= 1, got {s.lift_upsample}")
