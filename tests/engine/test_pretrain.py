@@ -9,7 +9,7 @@ import torch
 
 from radocc.data.index import load_index
 from radocc.data.pretrain import ImageSegDataset, check_pretrain_labels, pixel_classes
-from radocc.engine.pretrain import cosine_factor, evaluate_pretrain, pretrain, pretrain_loss
+from radocc.engine.pretrain import cosine_factor, evaluate_pretrain, lift_depth_targets, pretrain, pretrain_loss
 from radocc.engine.run import load_pretrained_parts
 from radocc.models import CameraStudent, FusionTeacher, load_config
 from radocc.models.pretrain import load_pretrained
@@ -158,3 +158,149 @@ def test_evaluation_counts_every_labelled_pixel(index, pretrained):
     res = evaluate_pretrain(pretrained, index, "val", progress=False)
     assert res["images"] == 6 * len(index["splits"]["val"])
     assert 0 <= res["miou"] <= 100 and 0 <= res["pixel_acc"] <= 100
+
+
+# --- the lift depth head ([pretrain] lift_depth_weight) -------------------------------------------------------------
+
+
+def _lcfg(**pre):
+    """The tiny test config with a lift depth head: a depth branch of one block, lift_depth_weight 1 unless given."""
+    cfg = _cfg(**{"lift_depth_weight": 1.0, **pre})
+    return dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, depth_blocks=1))
+
+
+def test_lift_depth_targets_take_the_nearest_surface_of_each_patch():
+    inf = float("inf")
+    depth = torch.tensor([[[10.0, 3.2, inf, inf],
+                           [0.0, 7.0, inf, 50.0],
+                           [0.4, 0.0, 44.9, 12.0],
+                           [inf, 0.9, 45.0, 30.0]]])  # 0 = outside the image, inf = sky
+    bins = lift_depth_targets(depth, (2, 2), 1.0, 45.0, 0.5)
+    # patch (0, 0): 3.2 m is the nearest surface -> bin floor((3.2 - 1) / 0.5) = 4; (0, 1): sky and 50 m, beyond the
+    # bins -> none; (1, 0): 0.4 and 0.9 m lie before the first bin, 0 is outside -> none; (1, 1): 12 m -> bin 22
+    assert bins.tolist() == [[[4, -1], [-1, 22]]]
+    # a map that does not tile into the feature pixels is refused (4 rows in patches of 2 cannot make 3)
+    with pytest.raises(ValueError, match="does not tile"):
+        lift_depth_targets(torch.ones(1, 4, 4), (3, 2), 1.0, 45.0, 0.5)
+    # the last patch may be cut by the edge, as the backbone rounds the feature size up
+    assert lift_depth_targets(torch.full((1, 5, 4), 2.0), (2, 2), 1.0, 45.0, 0.5).tolist() == [[[2, 2], [2, 2]]]
+
+
+def test_the_lift_depth_loss_is_the_students_depth_loss_and_training_lowers_it():
+    from radocc.engine.module import depth_loss
+    from radocc.models.pretrain import SegmentationNet
+
+    cfg = _lcfg(lift_depth_weight=2.0)
+    s = cfg.student
+    torch.manual_seed(0)
+    net = SegmentationNet(cfg, lift_depth=True)
+    images = torch.randn(2, 3, *s.image_size)
+    depth = torch.linspace(2.0, 30.0, s.image_size[1]).expand(2, *s.image_size).clone()
+    depth[:, :16] = float("inf")  # the sky over the top row of patches: no target there
+    batch = {"classes": torch.zeros(2, *s.image_size, dtype=torch.long), "depth": depth}
+    out = net(images)
+    assert out["lift_depth"].shape == (2, len(torch.arange(s.depth_min, s.depth_max, s.depth_step)), 2, 6)
+    assert torch.allclose(out["lift_depth"].sum(1), torch.ones(2, 2, 6))
+    got = pretrain_loss(out, batch, (s.depth_min, s.depth_max), 0.0, 2.0, s.depth_step)
+    bins = lift_depth_targets(depth, (2, 6), s.depth_min, s.depth_max, s.depth_step)
+    assert (bins[:, 0] == -1).all() and (bins[:, 1] >= 0).all()  # the top row of patches holds sky only
+    assert torch.allclose(got["loss_lift_depth"], 2.0 * depth_loss(out["lift_depth"][:, None], bins[:, None]))
+    assert torch.allclose(got["loss"], got["loss_seg"] + got["loss_lift_depth"])
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    first = float(got["loss_lift_depth"])
+    for _ in range(15):
+        loss = pretrain_loss(net(images), batch, (s.depth_min, s.depth_max), 0.0, 2.0, s.depth_step)["loss_lift_depth"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < 0.8 * first
+
+
+@pytest.fixture(scope="module")
+def lift_pretrained(index, tmp_path_factory):
+    return pretrain(_lcfg(), index, tmp_path_factory.mktemp("pretrain_lift"), progress=False)
+
+
+def test_students_and_the_teacher_start_their_lift_from_a_lift_pretraining(index, lift_pretrained):
+    """The checkpoint's lift loads key for key into the student's and the teacher's camera branch's ``view``,
+    and the student's depth on an image is the pretraining net's; the sparse-track student, which has no
+    lift, takes the backbone + neck alone; a plain pretraining leaves the student's lift as it was."""
+    from radocc.models import TPVStudent
+    from radocc.models.config import TPVConfig
+    from radocc.models.pretrain import SegmentationNet, pretrained_state
+
+    config, full = pretrained_state(lift_pretrained, parts=None)
+    assert config["pretrain"]["lift_depth_weight"] == 1.0
+    ref = {k: v for k, v in full.items() if k.startswith("view.")}
+    assert any(k.startswith("view.depth_branch.") for k in ref) and "view.net.weight" in ref
+    cfg = _lcfg(lift_depth_weight=0.0)
+    cfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, pretrained=str(lift_pretrained)),
+                              teacher=dataclasses.replace(cfg.teacher, pretrained=str(lift_pretrained)))
+    torch.manual_seed(1)
+    student, teacher = CameraStudent(cfg), FusionTeacher(cfg)
+    load_pretrained_parts(student, cfg, "baseline")
+    load_pretrained_parts(teacher, cfg, "teacher")
+    for name, v in ref.items():
+        assert torch.equal(student.state_dict()[name], v), name
+        assert torch.equal(teacher.camera.state_dict()[name], v), name
+    net = SegmentationNet(_lcfg(), lift_depth=True)
+    net.load_state_dict(full)
+    item = ImageSegDataset(index, "val", tuple(cfg.student.image_size))[0]
+    student.eval(), net.eval()
+    eye = torch.eye(4)[None, None].expand(1, 6, 4, 4)
+    with torch.no_grad():
+        images = item["image"][None, None].expand(1, 6, *item["image"].shape)
+        got = student(images, torch.eye(3).expand(1, 6, 3, 3) * 50 + torch.diag(torch.tensor([0.0, 0.0, -49.0])),
+                      eye, torch.eye(3).expand(1, 6, 3, 3), torch.eye(4)[None])["depth"][0, 0]
+        want = net(item["image"][None])["lift_depth"][0]
+    assert torch.allclose(got, want, atol=1e-6)
+    tcfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, kind="tpv"),
+                               tpv=TPVConfig(channels=8, heads=2, layers=1, downsample=4, pillar_points=2, points=2,
+                                             hybrid_points=0, ffn_channels=8, hidden_channels=8))
+    tpv = TPVStudent(tcfg)
+    load_pretrained_parts(tpv, tcfg, "baseline")
+    assert all(torch.equal(tpv.state_dict()[k], v) for k, v in full.items() if k.startswith(("backbone.", "neck.")))
+    res = evaluate_pretrain(lift_pretrained, index, "val", progress=False)
+    assert 0 <= res["lift_depth_within_1m"] <= 100 and res["lift_depth_pixels"] > 0
+
+
+def test_a_plain_pretraining_leaves_the_lift_alone(pretrained):
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, pretrained=str(pretrained)))
+    torch.manual_seed(2)
+    student = CameraStudent(cfg)
+    before = {k: v.clone() for k, v in student.state_dict().items() if k.startswith("view.")}
+    load_pretrained_parts(student, cfg, "baseline")
+    assert before and all(torch.equal(student.state_dict()[k], v) for k, v in before.items())
+
+
+def test_a_lift_pretraining_into_a_student_with_another_lift_is_refused(lift_pretrained):
+    cfg = _lcfg()
+    deeper = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, depth_blocks=cfg.student.depth_blocks + 1))
+    with pytest.raises(ValueError, match=r"backbone and lift do not match the student's .*\n  \d+ missing:\n    view\.depth_branch"):
+        load_pretrained(CameraStudent(deeper), lift_pretrained)
+
+
+@pytest.mark.parametrize("field", ["stereo", "camera_aware"])
+def test_a_lift_that_needs_more_than_one_image_is_refused_before_anything_is_written(index, tmp_path, field):
+    cfg = _lcfg()
+    cfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, **{field: True}))
+    with pytest.raises(ValueError, match="single images: not with \\[student\\] stereo or camera_aware"):
+        pretrain(cfg, index, tmp_path / "out", progress=False)
+    with pytest.raises(ValueError, match="must be >= 0"):
+        pretrain(_lcfg(lift_depth_weight=-1.0), index, tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_lift_fields_enter_the_pretraining_hash_only_with_a_lift_head(tmp_path):
+    from radocc.commands.ablate import pretrain_config
+    from radocc.models import load_config
+
+    base = load_config("study")
+    plain, lift = {"pretrain": True}, {"pretrain": {"lift_depth_weight": 1.0}}
+    deeper = {"student": {"depth_blocks": base.student.depth_blocks + 1}}
+    assert pretrain_config(base, plain)[1] == pretrain_config(base, dict(plain, **deeper))[1]
+    assert pretrain_config(base, lift)[1] != pretrain_config(base, dict(lift, **deeper))[1]
+    assert pretrain_config(base, lift)[1] != pretrain_config(base, plain)[1]
+    # the field's default stays out of the hash: pretrainings cached before it was added keep their folders
+    assert pretrain_config(base, {"pretrain": {"lift_depth_weight": 0.0}})[1] == pretrain_config(base, plain)[1]
