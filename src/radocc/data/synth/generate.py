@@ -54,6 +54,7 @@ class Preset:
     scenes: int = 8  # default scene count
     frames: int = 8  # default keyframes per scene
     val_scenes: int | None = None  # held-out scenes; None: a quarter of the scenes
+    val_ids: tuple[int, ...] | None = None  # which scenes are held out (default: the last val_scenes)
 
 
 _MINI_GRID = VoxelGrid((-20.0, -20.0, -1.0), (20.0, 20.0, 5.4), (0.4, 0.4, 0.8))
@@ -62,8 +63,25 @@ PRESETS = {
     "mini": Preset(_MINI_GRID, (96, 264), 720, 50.0, (2, 2, 2)),
     # study: mini's sensors and grid, 4x its training frames (12 scenes x 16), 2 held-out scenes x 16
     "study": Preset(_MINI_GRID, (96, 264), 720, 50.0, (2, 2, 2), scenes=14, frames=16, val_scenes=2),
+    # study_wide: the study world's 14 scenes (a scene is a function of the seed and its index) and 12 more for
+    # training, the same 2 held out (12 and 13): twice the training scenes, for the held-out depth's generalisation
+    "study_wide": Preset(_MINI_GRID, (96, 264), 720, 50.0, (2, 2, 2), scenes=26, frames=16, val_scenes=2,
+                         val_ids=(12, 13)),
     "occ3d": Preset(VoxelGrid.occ3d(), (450, 800), 1084, 70.0, (2, 2, 2)),
 }
+
+
+def scene_split(cfg: Preset, scenes: int, explicit_scenes: bool = False, val_fraction: float = 0.25) -> dict[str, list[str]]:
+    """Scene names of the training and held-out splits: the preset's ``val_ids`` (or its last ``val_scenes``)
+    at its own scene count, else the last ``val_fraction`` of the scenes (at least one where there are two)."""
+    if cfg.val_ids is not None and not explicit_scenes:
+        val = set(cfg.val_ids)
+    else:
+        n_val = cfg.val_scenes if cfg.val_scenes is not None and not explicit_scenes else (
+            max(1, int(round(scenes * val_fraction))) if scenes > 1 else 0)
+        val = set(range(scenes - n_val, scenes))
+    return {"train": [f"scene-{i:04d}" for i in range(scenes) if i not in val],
+            "val": [f"scene-{i:04d}" for i in range(scenes) if i in val]}
 
 
 def token(seed: int, *parts) -> str:
@@ -276,11 +294,7 @@ def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = 
             rot, tr, K = m[:3, :3], m[:3, 3], K_all[ci].double().numpy().tolist()
         T["calibrated_sensor"].append({"token": token(seed, "calib", ch), "sensor_token": token(seed, "sensor", ch),
                                        "translation": tr.tolist(), "rotation": matrix_to_quaternion(rot), "camera_intrinsic": K})
-    if cfg.val_scenes is not None and not explicit_scenes:
-        n_val = cfg.val_scenes
-    else:
-        n_val = max(1, int(round(scenes * val_fraction))) if scenes > 1 else 0
-    split = {"train": [f"scene-{i:04d}" for i in range(scenes - n_val)], "val": [f"scene-{i:04d}" for i in range(scenes - n_val, scenes)]}
+    split = scene_split(cfg, scenes, explicit_scenes, val_fraction)
     class_counts = np.zeros(18, np.int64)
     frame_seconds = []
     bar = tqdm(total=scenes * frames, desc=f"synth {preset}", unit="frame", disable=not progress)
