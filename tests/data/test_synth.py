@@ -213,6 +213,32 @@ def test_study_preset_has_four_times_the_mini_training_frames():
     assert study.grid == mini.grid and study.image == mini.image and study.val_scenes >= 2
 
 
+def test_study_wide_holds_out_the_study_worlds_val_scenes_and_doubles_its_training_scenes():
+    from radocc.data.synth.generate import scene_split
+
+    study, wide = PRESETS["study"], PRESETS["study_wide"]
+    s, w = scene_split(study, study.scenes), scene_split(wide, wide.scenes)
+    assert w["val"] == s["val"] == ["scene-0012", "scene-0013"]
+    assert set(s["train"]) < set(w["train"]) and len(w["train"]) == 2 * len(s["train"])
+    assert wide.grid == study.grid and wide.image == study.image and wide.frames == study.frames
+    assert wide.lidar_azimuths == study.lidar_azimuths and wide.subsamples == study.subsamples
+    # an explicit scene count falls back to the last quarter, as for every preset
+    assert scene_split(wide, 8, explicit_scenes=True)["val"] == ["scene-0006", "scene-0007"]
+
+
+def test_a_scene_is_the_same_whatever_the_scene_count(world, tmp_path):
+    """Scene i is a function of the seed and i: a world of one scene has the two-scene world's first scene, file
+    for file (what lets study_wide share the study world's scenes)."""
+    root = world[0]
+    synthesize(tmp_path, scenes=1, frames=2, seed=3, progress=False)
+    for sub in ("samples", "gts", "instances", "depth"):
+        one = sorted(q.relative_to(tmp_path) for q in (tmp_path / sub).rglob("*") if q.is_file())
+        assert one, sub
+        for rel in one:
+            assert "scene-0000" in str(rel)
+            assert (tmp_path / rel).read_bytes() == (root / rel).read_bytes(), rel
+
+
 def test_class_frequencies_look_like_a_street(world):
     _, summary, _ = world
     f = summary["class_frequency"]
