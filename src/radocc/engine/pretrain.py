@@ -55,6 +55,8 @@ def pretrain_loss(out: dict[str, Tensor], batch: dict[str, Tensor], depth_range:
     if "lift_depth" in out and lift_depth_weight > 0:
         from radocc.engine.module import depth_loss
 
+        if depth_step is None:
+            raise ValueError("a lift depth loss needs the depth bins' step ([student] depth_step)")
         probs = out["lift_depth"]
         bins = lift_depth_targets(batch["depth"], tuple(probs.shape[-2:]), *depth_range, depth_step)
         losses["loss_lift_depth"] = lift_depth_weight * depth_loss(probs[:, None], bins[:, None])
