@@ -10,6 +10,7 @@ from torch import Tensor
 
 from radocc.models.config import ModelConfig
 from radocc.models.layers import FPNNeck, ImageBackbone, load_checkpoint_file, state_mismatches
+from radocc.models.student import lift_from_config, upsample_for_lift
 
 PRETRAINED_PARTS = ("backbone", "neck")
 """The submodules a pretraining checkpoint hands to a student (``CameraStudent.backbone`` / ``.neck``)."""
@@ -54,7 +55,6 @@ class SegmentationNet(nn.Module):
         self.view, self.lift_upsample = None, s.lift_upsample
         if lift_depth:
             check_lift_pretrainable(s)
-            from radocc.models.student import lift_from_config
 
             self.view = lift_from_config(s, cfg.grid.build())
 
@@ -65,9 +65,7 @@ class SegmentationNet(nn.Module):
         if self.depth:
             out["log_depth"] = y[:, self.num_classes]
         if self.view is not None:
-            if self.lift_upsample > 1:
-                f = F.interpolate(f, scale_factor=self.lift_upsample, mode="bilinear", align_corners=False)
-            out["lift_depth"] = self.view.lift(f)[0]
+            out["lift_depth"] = self.view.depth_distribution(upsample_for_lift(f, self.lift_upsample))
         return out
 
 

@@ -126,20 +126,9 @@ class LSSViewTransform(nn.Module):
         self.c, self.grid, self.evidence = context_channels, grid, evidence
         self.out_channels = context_channels + (3 if evidence else 0)
 
-    def lift(self, f: Tensor, depth_bins: Tensor | None = None, cost: Tensor | None = None,
-             cam: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Features (M, C_in, h, w) -> depth probabilities (M, D, h, w) and the frustum points' values
-        (M, D, h, w, out_channels), before pooling (the export path pools them its own way).
-
-        ``depth_bins`` (M, h, w) int64 (-1 = none), the depth oracle's: where a bin is given, the features
-        are lifted with its one-hot distribution instead of the predicted one. The returned depth
-        probabilities stay the predicted ones (what the depth loss supervises).
-
-        ``cost`` (M, D, h, w), the stereo lift's plane-sweep cost (:func:`radocc.ops.stereo.plane_sweep_cost`):
-        required with ``stereo`` and refused without it.
-
-        ``cam`` (M, 27), each view's :func:`camera_aware_input`: required with ``camera_aware`` and refused
-        without it."""
+    def _depth_and_context(self, f: Tensor, cost: Tensor | None, cam: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Features (M, C_in, h, w) -> the predicted depth probabilities (M, D, h, w) and the context
+        features (M, context_channels, h, w); ``cost`` and ``cam`` as in :meth:`lift`."""
         if self.stereo != (cost is not None):
             raise ValueError("a stereo lift takes the plane-sweep cost and other lifts none")
         if self.camera_aware != (cam is not None):
@@ -154,12 +143,35 @@ class LSSViewTransform(nn.Module):
             logits = logits + self.depth_branch(fd)
         if cost is not None:
             logits = logits + self.stereo_branch(torch.cat([cost.to(f.dtype), f], 1))
-        depth = logits.softmax(1)
+        return logits.softmax(1), x[:, d:]
+
+    def depth_distribution(self, f: Tensor) -> Tensor:
+        """Features (M, C_in, h, w) -> the depth probabilities (M, D, h, w) of a single-image lift (neither
+        stereo nor camera-aware), without lifting the features: what ``radocc pretrain``'s lift depth head
+        trains."""
+        return self._depth_and_context(f, None, None)[0]
+
+    def lift(self, f: Tensor, depth_bins: Tensor | None = None, cost: Tensor | None = None,
+             cam: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Features (M, C_in, h, w) -> depth probabilities (M, D, h, w) and the frustum points' values
+        (M, D, h, w, out_channels), before pooling (the export path pools them its own way).
+
+        ``depth_bins`` (M, h, w) int64 (-1 = none), the depth oracle's: where a bin is given, the features
+        are lifted with its one-hot distribution instead of the predicted one. The returned depth
+        probabilities stay the predicted ones (what the depth loss supervises).
+
+        ``cost`` (M, D, h, w), the stereo lift's plane-sweep cost (:func:`radocc.ops.stereo.plane_sweep_cost`):
+        required with ``stereo`` and refused without it.
+
+        ``cam`` (M, 27), each view's :func:`camera_aware_input`: required with ``camera_aware`` and refused
+        without it."""
+        depth, context = self._depth_and_context(f, cost, cam)
+        d = len(self.depths)
         used = depth
         if depth_bins is not None:
             onehot = nn.functional.one_hot(depth_bins.clamp(min=0), d).movedim(-1, 1).to(depth.dtype)
             used = torch.where((depth_bins >= 0)[:, None], onehot, depth)
-        lifted = used[:, None] * x[:, d:, None]  # (M, C, D, h, w)
+        lifted = used[:, None] * context[:, :, None]  # (M, C, D, h, w)
         if self.evidence:
             lifted = torch.cat([lifted, depth_evidence(used)], 1)
         return depth, lifted.permute(0, 2, 3, 4, 1)
@@ -213,6 +225,13 @@ def lift_feature_shape(image_hw: tuple[int, int], lift_upsample: int = 1, stride
     the backbone's strided convolutions do), times ``lift_upsample``."""
     h, w = image_hw
     return -(-h // stride) * lift_upsample, -(-w // stride) * lift_upsample
+
+
+def upsample_for_lift(f: Tensor, factor: int) -> Tensor:
+    """The neck's features (M, C, h, w) upsampled bilinearly by ``[student] lift_upsample`` (unchanged at 1)."""
+    if factor > 1:
+        f = nn.functional.interpolate(f, scale_factor=factor, mode="bilinear", align_corners=False)
+    return f
 
 
 def lift_from_config(s, grid: VoxelGrid, match_channels: int | None = None) -> LSSViewTransform:
@@ -269,8 +288,7 @@ class CameraStudent(nn.Module):
         b, n = images.shape[:2]
         levels = self.backbone(images.flatten(0, 1), with_c2=with_c2)
         f = self.neck(*levels[1:]) if with_c2 else self.neck(*levels)
-        if self.lift_upsample > 1:
-            f = nn.functional.interpolate(f, scale_factor=self.lift_upsample, mode="bilinear", align_corners=False)
+        f = upsample_for_lift(f, self.lift_upsample)
         f = f.view(b, n, *f.shape[1:])
         return (f, levels[0].view(b, n, *levels[0].shape[1:])) if with_c2 else f
 
