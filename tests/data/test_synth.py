@@ -239,6 +239,59 @@ def test_a_scene_is_the_same_whatever_the_scene_count(world, tmp_path):
             assert (tmp_path / rel).read_bytes() == (root / rel).read_bytes(), rel
 
 
+def test_scenes_made_in_worker_processes_are_the_same_files(tmp_path):
+    """``workers=2`` makes the scenes in two processes; every file and table is the one a single process writes
+    (the summary's frame times aside)."""
+    kw = dict(scenes=2, frames=1, seed=3, image=(24, 66), lidar_azimuths=90, progress=False)
+    one, two = tmp_path / "one", tmp_path / "two"
+    synthesize(one, **kw)
+    synthesize(two, workers=2, **kw)
+    files = sorted(q.relative_to(one) for q in one.rglob("*") if q.is_file())
+    assert files == sorted(q.relative_to(two) for q in two.rglob("*") if q.is_file())
+    assert {str(q).split("/")[0] for q in files} >= {VERSION, "samples", "gts", "instances", "depth", "maps"}
+    for rel in files:
+        if rel.name != "synth_summary.json":
+            assert (one / rel).read_bytes() == (two / rel).read_bytes(), rel
+    with pytest.raises(ValueError, match="workers"):
+        synthesize(tmp_path / "bad", workers=0, **kw)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_the_camera_size_changes_the_images_alone(tmp_path):
+    """The study_hr world is the study world's scenes with larger cameras: the image size leaves the LiDAR, its
+    lidarseg and the voxel semantics as they were; mask_camera, cast from the camera rays, gains voxels (here 6-9%)
+    and loses a few (2-3%)."""
+    from radocc.data.synth.generate import scene_split
+
+    kw = dict(scenes=1, frames=2, seed=3, lidar_azimuths=90, progress=False)
+    small, large = tmp_path / "small", tmp_path / "large"
+    synthesize(small, image=(24, 66), **kw)
+    synthesize(large, image=(48, 132), **kw)
+    for sub in ("samples/LIDAR_TOP", "lidarseg"):
+        rels = sorted(q.relative_to(small) for q in (small / sub).rglob("*") if q.is_file())
+        assert rels
+        for rel in rels:
+            assert (small / rel).read_bytes() == (large / rel).read_bytes(), rel
+    labels = sorted(small.rglob("labels.npz"))
+    assert len(labels) == 2
+    for f in labels:
+        with np.load(f) as a, np.load(large / f.relative_to(small)) as b:
+            np.testing.assert_array_equal(a["semantics"], b["semantics"])
+            np.testing.assert_array_equal(a["mask_lidar"], b["mask_lidar"])
+            cam_a, cam_b = a["mask_camera"].astype(bool), b["mask_camera"].astype(bool)
+            assert cam_b.sum() > cam_a.sum() and (cam_a & ~cam_b).sum() < 0.05 * cam_a.sum()  # 4x the rays: more seen
+    image = next((large / "samples" / "CAM_FRONT").iterdir())
+    from PIL import Image
+
+    assert Image.open(image).size == (132, 48)
+    study, hr = PRESETS["study"], PRESETS["study_hr"]
+    assert hr.image == (192, 528) and hr.image[0] == 2 * study.image[0] and hr.image[1] == 2 * study.image[1]
+    import dataclasses
+
+    assert hr == dataclasses.replace(study, image=hr.image)
+    assert scene_split(hr, hr.scenes) == scene_split(study, study.scenes)
+
+
 def test_class_frequencies_look_like_a_street(world):
     _, summary, _ = world
     f = summary["class_frequency"]

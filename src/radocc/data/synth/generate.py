@@ -67,6 +67,10 @@ PRESETS = {
     # training, the same 2 held out (12 and 13): twice the training scenes, for the held-out depth's generalisation
     "study_wide": Preset(_MINI_GRID, (96, 264), 720, 50.0, (2, 2, 2), scenes=26, frames=16, val_scenes=2,
                          val_ids=(12, 13)),
+    # study_hr: the study world's scenes, LiDAR and ground truth (semantics identical; mask_camera from 4x the camera
+    # rays) with its cameras at twice the resolution, 192 x 528 (BEVDet-occ feeds 256 x 704): a wall 1 m farther moves
+    # its foot by 1.4 px at 20 m instead of 0.7
+    "study_hr": Preset(_MINI_GRID, (192, 528), 720, 50.0, (2, 2, 2), scenes=14, frames=16, val_scenes=2),
     "occ3d": Preset(VoxelGrid.occ3d(), (450, 800), 1084, 70.0, (2, 2, 2)),
 }
 
@@ -239,21 +243,193 @@ def lidar_directions(n_az: int) -> tuple[np.ndarray, np.ndarray]:
     return d, ring
 
 
+_TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
+           "sample", "sample_data", "sample_annotation", "map", "lidarseg")  # the nuScenes tables written
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)  # a worker per core: the ray casts in numpy / torch are single-threaded anyway
+
+
+@dataclass(frozen=True)
+class _SceneJob:
+    """One scene of :func:`synthesize`: writes its files and its part (tables, class counts, frame times)."""
+
+    out: str
+    cfg: Preset
+    seed: int
+    frames: int
+    part_key: dict
+
+    def __call__(self, si: int, bar=None) -> int:
+        _synth_scene(Path(self.out), self.cfg, self.seed, si, self.frames, self.part_key, bar)
+        return si
+
+
+def _synth_scene(out: Path, cfg: Preset, seed: int, si: int, frames: int, part_key: dict, bar=None) -> None:
+    """Generate scene ``si`` into ``out`` and leave its tables in ``out/.synth-parts/scene-<si>.json``."""
+    import time
+
+    from PIL import Image
+
+    H, W = cfg.image
+    K_all, cam2ego_all = nuscenes_rig(H, W)
+    l2e = lidar_to_ego()
+    ldirs_l, ring = lidar_directions(cfg.lidar_azimuths)
+    channels = list(CAMERA_NAMES) + ["LIDAR_TOP"]
+    part = out / ".synth-parts" / f"scene-{si:04d}.json"
+    T = {k: [] for k in _TABLES}
+    class_counts = np.zeros(18, np.int64)
+    frame_seconds = []
+    rng = np.random.default_rng([seed, si])
+    world = generate_world(rng, duration=frames * 0.5)
+    scene_name = f"scene-{si:04d}"
+    log_tok, map_tok, scene_tok = token(seed, "log", si), token(seed, "map", si), token(seed, "scene", si)
+    T["log"].append({"token": log_tok, "logfile": f"synth-{seed}-{si}", "vehicle": "synth-ego",
+                     "date_captured": "2026-12-14", "location": "synth-town"})
+    map_path = out / "maps" / f"{map_tok}.png"
+    map_path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray((world.raster.T[::-1] * 15).astype(np.uint8)).save(map_path, format="PNG")
+    T["map"].append({"token": map_tok, "log_tokens": [log_tok], "category": "semantic_prior", "filename": f"maps/{map_tok}.png"})
+    sample_toks = [token(seed, "sample", si, f) for f in range(frames)]
+    T["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": frames, "first_sample_token": sample_toks[0],
+                       "last_sample_token": sample_toks[-1], "name": scene_name,
+                       "description": f"synthetic scene {si} (seed {seed})"})
+    ann_by_inst: dict[int, list[str]] = {}
+    ann_row: dict[str, int] = {}  # annotation token -> its row, to link prev/next
+    inst_prim = {world.prims[i].instance: world.prims[i] for i in world.things}
+    for f in range(frames):
+        t0 = time.perf_counter()
+        t = f * 0.5
+        ts = 1_600_000_000_000_000 + si * 100_000_000 + f * 500_000
+        pos, yaw = world.ego_pose(t)
+        e2g = ego_to_global(pos, yaw)
+        prims_t = world.at_time(t)
+        table = PrimTable.build(prims_t)
+        T["sample"].append({"token": sample_toks[f], "timestamp": ts, "prev": sample_toks[f - 1] if f else "",
+                            "next": sample_toks[f + 1] if f + 1 < frames else "", "scene_token": scene_tok})
+        for ch in channels:
+            sd_tok = token(seed, "sd", si, f, ch)
+            ep_tok = token(seed, "ego", si, f, ch)
+            T["ego_pose"].append({"token": ep_tok, "timestamp": ts, "rotation": yaw_quaternion(yaw), "translation": e2g[:3, 3].tolist()})
+            base = f"{scene_name}__{ch}__{ts}"
+            is_lidar = ch == "LIDAR_TOP"
+            fn = f"samples/{ch}/{base}.pcd.bin" if is_lidar else f"samples/{ch}/{base}.jpg"
+            T["sample_data"].append({"token": sd_tok, "sample_token": sample_toks[f], "ego_pose_token": ep_tok,
+                                     "calibrated_sensor_token": token(seed, "calib", ch), "timestamp": ts,
+                                     "fileformat": "pcd" if is_lidar else "jpg", "is_key_frame": True,
+                                     "height": 0 if is_lidar else H, "width": 0 if is_lidar else W, "filename": fn,
+                                     "prev": token(seed, "sd", si, f - 1, ch) if f else "",
+                                     "next": token(seed, "sd", si, f + 1, ch) if f + 1 < frames else ""})
+        # cameras (their rays, in the ego frame, are kept for mask_camera)
+        cam_o, cam_d, cam_t = [], [], []
+        for ci, ch in enumerate(CAMERA_NAMES):
+            c2g = torch.from_numpy(e2g) @ cam2ego_all[ci].double()
+            o, d = generate_rays(K_all[ci][None, None].double(), c2g[None, None], H, W)
+            o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+            hits = cast(world, table, o, d)
+            o_e, d_e = generate_rays(K_all[ci][None, None], cam2ego_all[ci][None, None], H, W)
+            cam_o.append(o_e.reshape(-1, 3).numpy())
+            cam_d.append(d_e.reshape(-1, 3).numpy())
+            cam_t.append(hits.t.numpy())
+            rgb = (shade(hits, d, seed * 7919 + si).reshape(H, W, 3).numpy() * 255).round().astype(np.uint8)
+            base = f"{scene_name}__{ch}__{ts}"
+            _save_image(out / "samples" / ch / f"{base}.jpg", rgb)
+            inst = torch.where(hits.cls >= 0, hits.inst * 32 + hits.cls, torch.full_like(hits.cls, -1))
+            _save_npy(out / "instances" / ch / f"{base}.npy", inst.reshape(H, W).numpy().astype(np.int32))
+            zdepth = hits.t * (d @ c2g[:3, 2])
+            _save_npy(out / "depth" / ch / f"{base}.npy", zdepth.reshape(H, W).numpy().astype(np.float16))
+        # lidar
+        l2g = e2g @ l2e
+        dl = torch.from_numpy(ldirs_l)
+        dg = dl @ torch.from_numpy(l2g[:3, :3]).T
+        og = torch.from_numpy(l2g[:3, 3]).expand_as(dg).contiguous()
+        lh = cast(world, table, og, dg)
+        noise = rng.normal(0.0, 0.02, len(dl))
+        tn = lh.t.numpy() + noise
+        ok = np.isfinite(lh.t.numpy()) & (tn < cfg.lidar_range) & (tn > 1.0)
+        pts_l = (ldirs_l[ok] * tn[ok, None]).astype(np.float32)
+        cos = np.abs((lh.normal.numpy()[ok] * dg.numpy()[ok]).sum(1))
+        intensity = (255 * lh.albedo.numpy()[ok].mean(1) * (0.3 + 0.7 * cos)).astype(np.float32)
+        pcd = np.concatenate([pts_l, intensity[:, None], ring[ok, None].astype(np.float32)], 1).astype(np.float32)
+        lbase = f"{scene_name}__LIDAR_TOP__{ts}"
+        (out / "samples" / "LIDAR_TOP").mkdir(parents=True, exist_ok=True)
+        (out / "samples" / "LIDAR_TOP" / f"{lbase}.pcd.bin").write_bytes(pcd.tobytes())
+        lcls = lh.cls.numpy()[ok]
+        raw = np.array(ns.OCC3D_TO_RAW, np.uint8)[lcls]
+        lsd = token(seed, "sd", si, f, "LIDAR_TOP")
+        (out / "lidarseg" / VERSION).mkdir(parents=True, exist_ok=True)
+        (out / "lidarseg" / VERSION / f"{lsd}_lidarseg.bin").write_bytes(raw.tobytes())
+        T["lidarseg"].append({"token": token(seed, "lidarseg", si, f), "sample_data_token": lsd,
+                              "filename": f"lidarseg/{VERSION}/{lsd}_lidarseg.bin"})
+        # boxes of every thing
+        inst_hits = lh.inst.numpy()[ok]
+        for p in prims_t:
+            if p.instance not in inst_prim:
+                continue
+            itok = token(seed, "instance", si, p.instance)
+            atok = token(seed, "ann", si, f, p.instance)
+            lst = ann_by_inst.setdefault(p.instance, [])
+            moving = any(world.prims[m.prim].instance == p.instance for m in world.movers)
+            cname = OCC3D_CLASSES[p.cls]
+            if cname == "pedestrian":
+                attr = "pedestrian.moving" if moving else "pedestrian.standing"
+            elif cname in ("bicycle", "motorcycle"):
+                attr = "cycle.with_rider" if moving else "cycle.without_rider"
+            elif cname in ("car", "truck", "bus", "trailer", "construction_vehicle"):
+                attr = "vehicle.moving" if moving else "vehicle.parked"
+            else:
+                attr = None
+            npts = int((inst_hits == p.instance).sum())
+            T["sample_annotation"].append({
+                "token": atok, "sample_token": sample_toks[f], "instance_token": itok,
+                "visibility_token": "4" if npts > 0 else "1",
+                "attribute_tokens": [token(seed, "attribute", attr)] if attr else [],
+                "translation": [float(v) for v in p.center], "size": [float(p.size[1]), float(p.size[0]), float(p.size[2])],
+                "rotation": yaw_quaternion(p.yaw), "prev": lst[-1] if lst else "", "next": "",
+                "num_lidar_pts": npts, "num_radar_pts": 0})
+            if lst:
+                T["sample_annotation"][ann_row[lst[-1]]]["next"] = atok
+            ann_row[atok] = len(T["sample_annotation"]) - 1
+            lst.append(atok)
+        # Occ3D ground truth in the ego frame
+        pts_ego = pts_l.astype(np.float64) @ l2e[:3, :3].T + l2e[:3, 3]
+        sem = occupancy_labels(world, prims_t, e2g, cfg.grid, cfg.subsamples, pts_ego, lcls)
+        ldirs_ego = ldirs_l @ l2e[:3, :3].T
+        lt = np.where(ok, tn, np.inf)
+        m_lidar, m_cam = visibility_masks(sem, cfg.grid, l2e[:3, 3], ldirs_ego, lt, cfg.lidar_range,
+                                          np.concatenate(cam_o), np.concatenate(cam_d), np.concatenate(cam_t))
+        _deterministic_npz(out / "gts" / scene_name / sample_toks[f] / "labels.npz", semantics=sem,
+                           mask_lidar=m_lidar, mask_camera=m_cam)
+        class_counts += np.bincount(sem.reshape(-1), minlength=18)
+        frame_seconds.append(time.perf_counter() - t0)
+        if bar is not None:
+            bar.update(1)
+    for inst_id, toks in ann_by_inst.items():
+        p = inst_prim[inst_id]
+        T["instance"].append({"token": token(seed, "instance", si, inst_id),
+                              "category_token": token(seed, "category", ns.NUSCENES_CATEGORIES[ns.OCC3D_TO_RAW[p.cls]]),
+                              "nbr_annotations": len(toks), "first_annotation_token": toks[0], "last_annotation_token": toks[-1]})
+    tmp = part.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"key": part_key, "tables": T, "class_counts": class_counts.tolist(),
+                               "frame_seconds": frame_seconds}))
+    tmp.replace(part)
+
+
 def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = None, seed: int = 0, preset: str = "mini",
                val_fraction: float = 0.25, progress: bool = True, image: tuple[int, int] | None = None,
-               lidar_azimuths: int | None = None) -> dict:
+               lidar_azimuths: int | None = None, workers: int = 1) -> dict:
     """Generate ``scenes`` scenes of ``frames`` keyframes into ``out`` (see the module docstring);
     ``None`` takes the preset's counts (and its held-out scene count, else ``val_fraction``).
 
     ``image`` and ``lidar_azimuths`` override the preset's stored image size and LiDAR resolution.
+    ``workers`` > 1 makes that many scenes at once in processes of their own (the ray casts use one core
+    each); the files and tables are the same for any count.
     Resumable: each finished scene leaves its tables in ``out/.synth-parts/``; a rerun with the same
     arguments skips those scenes (a scene is fully rewritten if it was interrupted). The tables are
     written once every scene is done. Returns a summary: per-frame seconds, class frequencies of the
     Occ3D labels, the split.
     """
-    import time
-
-    from PIL import Image
     from tqdm import tqdm
 
     if preset not in PRESETS:
@@ -264,6 +440,8 @@ def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = 
     frames = cfg.frames if frames is None else frames
     if scenes < 1 or frames < 1:
         raise ValueError(f"scenes and frames must be >= 1, got {scenes} and {frames}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     import dataclasses
 
     if image is not None:
@@ -271,12 +449,9 @@ def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = 
     if lidar_azimuths is not None:
         cfg = dataclasses.replace(cfg, lidar_azimuths=int(lidar_azimuths))
     out = Path(out)
-    H, W = cfg.image
-    K_all, cam2ego_all = nuscenes_rig(H, W)
+    K_all, cam2ego_all = nuscenes_rig(*cfg.image)
     l2e = lidar_to_ego()
-    ldirs_l, ring = lidar_directions(cfg.lidar_azimuths)
-    T = {k: [] for k in ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
-                         "log", "scene", "sample", "sample_data", "sample_annotation", "map", "lidarseg")}
+    T = {k: [] for k in _TABLES}
     for i, name in enumerate(ns.NUSCENES_CATEGORIES):
         T["category"].append({"token": token(seed, "category", name), "name": name, "description": name, "index": i})
     for a in ns.ATTRIBUTES:
@@ -301,152 +476,28 @@ def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = 
     parts = out / ".synth-parts"
     parts.mkdir(parents=True, exist_ok=True)
     part_key = {"seed": seed, "frames": frames, "preset": repr(cfg), "version": VERSION}
+    todo = []
     for si in range(scenes):
         part = parts / f"scene-{si:04d}.json"
-        if part.exists():
-            done = json.loads(part.read_text())
-            if done["key"] == part_key:
-                for name, rows in done["tables"].items():
-                    T[name].extend(rows)
-                class_counts += np.asarray(done["class_counts"], np.int64)
-                frame_seconds.extend(done["frame_seconds"])
+        if not (part.exists() and json.loads(part.read_text())["key"] == part_key):
+            todo.append(si)
+    bar.update((scenes - len(todo)) * frames)
+    job = _SceneJob(str(out), cfg, seed, frames, part_key)
+    if workers > 1 and len(todo) > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(min(workers, len(todo)), initializer=_one_thread) as pool:
+            for _ in pool.imap_unordered(job, todo):
                 bar.update(frames)
-                continue
-        start = {name: len(rows) for name, rows in T.items()}
-        counts0, nsec0 = class_counts.copy(), len(frame_seconds)
-        rng = np.random.default_rng([seed, si])
-        world = generate_world(rng, duration=frames * 0.5)
-        scene_name = f"scene-{si:04d}"
-        log_tok, map_tok, scene_tok = token(seed, "log", si), token(seed, "map", si), token(seed, "scene", si)
-        T["log"].append({"token": log_tok, "logfile": f"synth-{seed}-{si}", "vehicle": "synth-ego",
-                         "date_captured": "2026-12-14", "location": "synth-town"})
-        map_path = out / "maps" / f"{map_tok}.png"
-        map_path.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray((world.raster.T[::-1] * 15).astype(np.uint8)).save(map_path, format="PNG")
-        T["map"].append({"token": map_tok, "log_tokens": [log_tok], "category": "semantic_prior", "filename": f"maps/{map_tok}.png"})
-        sample_toks = [token(seed, "sample", si, f) for f in range(frames)]
-        T["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": frames, "first_sample_token": sample_toks[0],
-                           "last_sample_token": sample_toks[-1], "name": scene_name,
-                           "description": f"synthetic scene {si} (seed {seed})"})
-        ann_by_inst: dict[int, list[str]] = {}
-        ann_row: dict[str, int] = {}  # annotation token -> its row, to link prev/next
-        inst_prim = {world.prims[i].instance: world.prims[i] for i in world.things}
-        for f in range(frames):
-            t0 = time.perf_counter()
-            t = f * 0.5
-            ts = 1_600_000_000_000_000 + si * 100_000_000 + f * 500_000
-            pos, yaw = world.ego_pose(t)
-            e2g = ego_to_global(pos, yaw)
-            prims_t = world.at_time(t)
-            table = PrimTable.build(prims_t)
-            T["sample"].append({"token": sample_toks[f], "timestamp": ts, "prev": sample_toks[f - 1] if f else "",
-                                "next": sample_toks[f + 1] if f + 1 < frames else "", "scene_token": scene_tok})
-            for ch in channels:
-                sd_tok = token(seed, "sd", si, f, ch)
-                ep_tok = token(seed, "ego", si, f, ch)
-                T["ego_pose"].append({"token": ep_tok, "timestamp": ts, "rotation": yaw_quaternion(yaw), "translation": e2g[:3, 3].tolist()})
-                base = f"{scene_name}__{ch}__{ts}"
-                is_lidar = ch == "LIDAR_TOP"
-                fn = f"samples/{ch}/{base}.pcd.bin" if is_lidar else f"samples/{ch}/{base}.jpg"
-                T["sample_data"].append({"token": sd_tok, "sample_token": sample_toks[f], "ego_pose_token": ep_tok,
-                                         "calibrated_sensor_token": token(seed, "calib", ch), "timestamp": ts,
-                                         "fileformat": "pcd" if is_lidar else "jpg", "is_key_frame": True,
-                                         "height": 0 if is_lidar else H, "width": 0 if is_lidar else W, "filename": fn,
-                                         "prev": token(seed, "sd", si, f - 1, ch) if f else "",
-                                         "next": token(seed, "sd", si, f + 1, ch) if f + 1 < frames else ""})
-            # cameras (their rays, in the ego frame, are kept for mask_camera)
-            cam_o, cam_d, cam_t = [], [], []
-            for ci, ch in enumerate(CAMERA_NAMES):
-                c2g = torch.from_numpy(e2g) @ cam2ego_all[ci].double()
-                o, d = generate_rays(K_all[ci][None, None].double(), c2g[None, None], H, W)
-                o, d = o.reshape(-1, 3), d.reshape(-1, 3)
-                hits = cast(world, table, o, d)
-                o_e, d_e = generate_rays(K_all[ci][None, None], cam2ego_all[ci][None, None], H, W)
-                cam_o.append(o_e.reshape(-1, 3).numpy())
-                cam_d.append(d_e.reshape(-1, 3).numpy())
-                cam_t.append(hits.t.numpy())
-                rgb = (shade(hits, d, seed * 7919 + si).reshape(H, W, 3).numpy() * 255).round().astype(np.uint8)
-                base = f"{scene_name}__{ch}__{ts}"
-                _save_image(out / "samples" / ch / f"{base}.jpg", rgb)
-                inst = torch.where(hits.cls >= 0, hits.inst * 32 + hits.cls, torch.full_like(hits.cls, -1))
-                _save_npy(out / "instances" / ch / f"{base}.npy", inst.reshape(H, W).numpy().astype(np.int32))
-                zdepth = hits.t * (d @ c2g[:3, 2])
-                _save_npy(out / "depth" / ch / f"{base}.npy", zdepth.reshape(H, W).numpy().astype(np.float16))
-            # lidar
-            l2g = e2g @ l2e
-            dl = torch.from_numpy(ldirs_l)
-            dg = dl @ torch.from_numpy(l2g[:3, :3]).T
-            og = torch.from_numpy(l2g[:3, 3]).expand_as(dg).contiguous()
-            lh = cast(world, table, og, dg)
-            noise = rng.normal(0.0, 0.02, len(dl))
-            tn = lh.t.numpy() + noise
-            ok = np.isfinite(lh.t.numpy()) & (tn < cfg.lidar_range) & (tn > 1.0)
-            pts_l = (ldirs_l[ok] * tn[ok, None]).astype(np.float32)
-            cos = np.abs((lh.normal.numpy()[ok] * dg.numpy()[ok]).sum(1))
-            intensity = (255 * lh.albedo.numpy()[ok].mean(1) * (0.3 + 0.7 * cos)).astype(np.float32)
-            pcd = np.concatenate([pts_l, intensity[:, None], ring[ok, None].astype(np.float32)], 1).astype(np.float32)
-            lbase = f"{scene_name}__LIDAR_TOP__{ts}"
-            (out / "samples" / "LIDAR_TOP").mkdir(parents=True, exist_ok=True)
-            (out / "samples" / "LIDAR_TOP" / f"{lbase}.pcd.bin").write_bytes(pcd.tobytes())
-            lcls = lh.cls.numpy()[ok]
-            raw = np.array(ns.OCC3D_TO_RAW, np.uint8)[lcls]
-            lsd = token(seed, "sd", si, f, "LIDAR_TOP")
-            (out / "lidarseg" / VERSION).mkdir(parents=True, exist_ok=True)
-            (out / "lidarseg" / VERSION / f"{lsd}_lidarseg.bin").write_bytes(raw.tobytes())
-            T["lidarseg"].append({"token": token(seed, "lidarseg", si, f), "sample_data_token": lsd,
-                                  "filename": f"lidarseg/{VERSION}/{lsd}_lidarseg.bin"})
-            # boxes of every thing
-            inst_hits = lh.inst.numpy()[ok]
-            for p in prims_t:
-                if p.instance not in inst_prim:
-                    continue
-                itok = token(seed, "instance", si, p.instance)
-                atok = token(seed, "ann", si, f, p.instance)
-                lst = ann_by_inst.setdefault(p.instance, [])
-                moving = any(world.prims[m.prim].instance == p.instance for m in world.movers)
-                cname = OCC3D_CLASSES[p.cls]
-                if cname == "pedestrian":
-                    attr = "pedestrian.moving" if moving else "pedestrian.standing"
-                elif cname in ("bicycle", "motorcycle"):
-                    attr = "cycle.with_rider" if moving else "cycle.without_rider"
-                elif cname in ("car", "truck", "bus", "trailer", "construction_vehicle"):
-                    attr = "vehicle.moving" if moving else "vehicle.parked"
-                else:
-                    attr = None
-                npts = int((inst_hits == p.instance).sum())
-                T["sample_annotation"].append({
-                    "token": atok, "sample_token": sample_toks[f], "instance_token": itok,
-                    "visibility_token": "4" if npts > 0 else "1",
-                    "attribute_tokens": [token(seed, "attribute", attr)] if attr else [],
-                    "translation": [float(v) for v in p.center], "size": [float(p.size[1]), float(p.size[0]), float(p.size[2])],
-                    "rotation": yaw_quaternion(p.yaw), "prev": lst[-1] if lst else "", "next": "",
-                    "num_lidar_pts": npts, "num_radar_pts": 0})
-                if lst:
-                    T["sample_annotation"][ann_row[lst[-1]]]["next"] = atok
-                ann_row[atok] = len(T["sample_annotation"]) - 1
-                lst.append(atok)
-            # Occ3D ground truth in the ego frame
-            pts_ego = pts_l.astype(np.float64) @ l2e[:3, :3].T + l2e[:3, 3]
-            sem = occupancy_labels(world, prims_t, e2g, cfg.grid, cfg.subsamples, pts_ego, lcls)
-            ldirs_ego = ldirs_l @ l2e[:3, :3].T
-            lt = np.where(ok, tn, np.inf)
-            m_lidar, m_cam = visibility_masks(sem, cfg.grid, l2e[:3, 3], ldirs_ego, lt, cfg.lidar_range,
-                                              np.concatenate(cam_o), np.concatenate(cam_d), np.concatenate(cam_t))
-            _deterministic_npz(out / "gts" / scene_name / sample_toks[f] / "labels.npz", semantics=sem,
-                               mask_lidar=m_lidar, mask_camera=m_cam)
-            class_counts += np.bincount(sem.reshape(-1), minlength=18)
-            frame_seconds.append(time.perf_counter() - t0)
-            bar.update(1)
-        for inst_id, toks in ann_by_inst.items():
-            p = inst_prim[inst_id]
-            T["instance"].append({"token": token(seed, "instance", si, inst_id),
-                                  "category_token": token(seed, "category", ns.NUSCENES_CATEGORIES[ns.OCC3D_TO_RAW[p.cls]]),
-                                  "nbr_annotations": len(toks), "first_annotation_token": toks[0], "last_annotation_token": toks[-1]})
-        tmp = part.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"key": part_key, "tables": {name: rows[start[name]:] for name, rows in T.items()},
-                                   "class_counts": (class_counts - counts0).tolist(),
-                                   "frame_seconds": frame_seconds[nsec0:]}))
-        tmp.replace(part)
+    else:
+        for si in todo:
+            job(si, bar)
+    for si in range(scenes):  # the tables in scene order, however the scenes were made
+        done = json.loads((parts / f"scene-{si:04d}.json").read_text())
+        for name, rows in done["tables"].items():
+            T[name].extend(rows)
+        class_counts += np.asarray(done["class_counts"], np.int64)
+        frame_seconds.extend(done["frame_seconds"])
     bar.close()
     (out / VERSION).mkdir(parents=True, exist_ok=True)
     for name, rows in T.items():
