@@ -138,6 +138,10 @@ def test_teacher_baseline_and_distilled_student_train_and_evaluate(world, tmp_pa
             assert sum(v[key] * v["voxels"] for v in parts.values()) == pytest.approx(whole[key] * whole["voxels"])
         assert sum(v["predicted"] for v in parts.values()) == whole["predicted"]
         assert 0 <= whole["on_free"] <= 1 - whole["precision"] + 1e-9
+        for v in [whole, *parts.values()]:  # IoU = TP / (GT + predicted - TP) over the band's voxels
+            tp = v["right"] * v["voxels"]
+            assert v["iou"] == pytest.approx(tp / max(1.0, v["voxels"] + v["predicted"] - tp))
+            assert 0 <= v["iou"] <= min(v["right"], v["precision"]) + 1e-9
     assert 0 < parts["0-10"]["voxels"] or 0 < parts["10-1000"]["voxels"]
     with pytest.raises(ValueError, match="ranges must be at least two ascending"):
         class_reach({"baseline": str(b_ckpt)}, index, "val", ("car",), ranges=(10, 5))

@@ -288,7 +288,8 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
     the class (``right``), the share predicted free (``free``) and the mean predicted probability of
     the class (``p_gt``) - does a model know an object is there even where the argmax says free? - and,
     over the voxels it predicts as the class, the share that are the class (``precision``) and the share
-    that are free in the labels (``on_free``) - is its IoU lost to misses or to voxels it paints?
+    that are free in the labels (``on_free``) - is its IoU lost to misses or to voxels it paints? - and
+    the class's IoU over those voxels (``iou``, the Occ3D metric's over the same samples).
 
     With ``ranges`` (ascending edges in metres, e.g. ``(0, 8, 14, 20, 30)``) each class also gets
     ``by_range``: the same counts for the voxels whose centre lies at a horizontal distance from the
@@ -308,9 +309,10 @@ def class_reach(ckpts: dict[str, str], index: str, split: str = "val", classes=R
 
     def shares(acc: Tensor, j: int) -> dict[str, float]:
         n, said = float(acc[0, j]) or 1.0, float(acc[4, j]) or 1.0
+        union = float(acc[0, j] + acc[4, j] - acc[1, j]) or 1.0
         return {"voxels": float(acc[0, j]), "right": float(acc[1, j]) / n, "free": float(acc[2, j]) / n,
                 "p_gt": float(acc[3, j]) / n, "predicted": float(acc[4, j]), "precision": float(acc[1, j]) / said,
-                "on_free": float(acc[5, j]) / said}
+                "on_free": float(acc[5, j]) / said, "iou": float(acc[1, j]) / union}
 
     out: dict[str, dict[str, dict]] = {}
     for name, path in ckpts.items():
@@ -475,14 +477,15 @@ def reach_table(res: dict) -> str:
 
 
 def reach_range_table(res: dict) -> str:
-    """The ``by_range`` counts of :func:`class_reach`: a row per model and range, right / free (voxels)."""
+    """The ``by_range`` counts of :func:`class_reach`: a row per model and range, right / free / IoU (voxels)."""
     classes = list(next(iter(res.values())))
-    lines = ["| model | range (m) | " + " | ".join(f"{c}: right / free (voxels)" for c in classes) + " |",
+    lines = ["| model | range (m) | " + " | ".join(f"{c}: right / free / IoU (voxels)" for c in classes) + " |",
              "| --- | --- |" + " --- |" * len(classes)]
     for name, r in res.items():
         for k in r[classes[0]]["by_range"]:
             cells = [r[c]["by_range"][k] for c in classes]
-            lines.append(f"| {name} | {k} | " + " | ".join(f"{100 * v['right']:.0f}% / {100 * v['free']:.0f}% ({v['voxels']:.0f})"
+            lines.append(f"| {name} | {k} | " + " | ".join(f"{100 * v['right']:.0f}% / {100 * v['free']:.0f}% / {100 * v['iou']:.1f} "
+                                                         f"({v['voxels']:.0f})"
                                                          for v in cells) + " |")
     return "\n".join(lines) + "\n"
 
