@@ -9,7 +9,8 @@ import torch
 
 from radocc.data.index import load_index
 from radocc.data.pretrain import ImageSegDataset, check_pretrain_labels, pixel_classes
-from radocc.engine.pretrain import cosine_factor, evaluate_pretrain, lift_depth_targets, pretrain, pretrain_loss
+from radocc.engine.pretrain import cosine_factor, evaluate_pretrain, pretrain, pretrain_loss
+from radocc.ops.depth import patch_depth_bins
 from radocc.engine.run import load_pretrained_parts
 from radocc.models import CameraStudent, FusionTeacher, load_config
 from radocc.models.pretrain import load_pretrained
@@ -169,23 +170,6 @@ def _lcfg(**pre):
     return dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, depth_blocks=1))
 
 
-def test_lift_depth_targets_take_the_nearest_surface_of_each_patch():
-    inf = float("inf")
-    depth = torch.tensor([[[10.0, 3.2, inf, inf],
-                           [0.0, 7.0, inf, 50.0],
-                           [0.4, 0.0, 44.9, 12.0],
-                           [inf, 0.9, 45.0, 30.0]]])  # 0 = outside the image, inf = sky
-    bins = lift_depth_targets(depth, (2, 2), 1.0, 45.0, 0.5)
-    # patch (0, 0): 3.2 m is the nearest surface -> bin floor((3.2 - 1) / 0.5) = 4; (0, 1): sky and 50 m, beyond the
-    # bins -> none; (1, 0): 0.4 and 0.9 m lie before the first bin, 0 is outside -> none; (1, 1): 12 m -> bin 22
-    assert bins.tolist() == [[[4, -1], [-1, 22]]]
-    # a map that does not tile into the feature pixels is refused (4 rows in patches of 2 cannot make 3)
-    with pytest.raises(ValueError, match="does not tile"):
-        lift_depth_targets(torch.ones(1, 4, 4), (3, 2), 1.0, 45.0, 0.5)
-    # the last patch may be cut by the edge, as the backbone rounds the feature size up
-    assert lift_depth_targets(torch.full((1, 5, 4), 2.0), (2, 2), 1.0, 45.0, 0.5).tolist() == [[[2, 2], [2, 2]]]
-
-
 def test_the_lift_depth_loss_is_the_students_depth_loss_and_training_lowers_it():
     from radocc.engine.module import depth_loss
     from radocc.models.pretrain import SegmentationNet
@@ -202,7 +186,7 @@ def test_the_lift_depth_loss_is_the_students_depth_loss_and_training_lowers_it()
     assert out["lift_depth"].shape == (2, len(torch.arange(s.depth_min, s.depth_max, s.depth_step)), 2, 6)
     assert torch.allclose(out["lift_depth"].sum(1), torch.ones(2, 2, 6))
     got = pretrain_loss(out, batch, (s.depth_min, s.depth_max), 0.0, 2.0, s.depth_step)
-    bins = lift_depth_targets(depth, (2, 6), s.depth_min, s.depth_max, s.depth_step)
+    bins = patch_depth_bins(depth, (2, 6), s.depth_min, s.depth_max, s.depth_step)
     assert (bins[:, 0] == -1).all() and (bins[:, 1] >= 0).all()  # the top row of patches holds sky only
     assert torch.allclose(got["loss_lift_depth"], 2.0 * depth_loss(out["lift_depth"][:, None], bins[:, None]))
     assert torch.allclose(got["loss"], got["loss_seg"] + got["loss_lift_depth"])

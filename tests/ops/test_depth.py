@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from radocc.ops.depth import depth_bin_index, depth_map_from_points, project_points
+from radocc.ops.depth import depth_bin_index, depth_map_from_points, patch_depth_bins, project_points
 from radocc.ops.voxel_pool import frustum_points
 
 
@@ -84,3 +84,20 @@ def test_pixel_maps_keep_the_nearest_point_and_its_label():
     d2, c2 = pixel_maps_from_points(cloud, labels, K, cam2ego, img_aug, bda, (H, W), feat_hw=(4, 11))
     assert d2.shape == (1, 4, 11) and d2[0, 1, 3].item() == pytest.approx(5.0) and c2[0, 1, 3].item() == 11
     torch.testing.assert_close(d2, depth_map_from_points(cloud, K, cam2ego, img_aug, bda, (H, W), (4, 11)))
+
+
+def test_patch_depth_bins_take_the_nearest_surface_of_each_patch():
+    inf = float("inf")
+    depth = torch.tensor([[[10.0, 3.2, inf, inf],
+                           [0.0, 7.0, inf, 50.0],
+                           [0.4, 0.0, 44.9, 12.0],
+                           [inf, 0.9, 45.0, 30.0]]])  # 0 = outside the image, inf = sky
+    bins = patch_depth_bins(depth, (2, 2), 1.0, 45.0, 0.5)
+    # patch (0, 0): 3.2 m is the nearest surface -> bin floor((3.2 - 1) / 0.5) = 4; (0, 1): sky and 50 m, beyond the
+    # bins -> none; (1, 0): 0.4 and 0.9 m lie before the first bin, 0 is outside -> none; (1, 1): 12 m -> bin 22
+    assert bins.tolist() == [[[4, -1], [-1, 22]]]
+    # a map that does not tile into the feature pixels is refused (4 rows in patches of 2 cannot make 3)
+    with pytest.raises(ValueError, match="does not tile"):
+        patch_depth_bins(torch.ones(1, 4, 4), (3, 2), 1.0, 45.0, 0.5)
+    # the last patch may be cut by the edge, as the backbone rounds the feature size up
+    assert patch_depth_bins(torch.full((1, 5, 4), 2.0), (2, 2), 1.0, 45.0, 0.5).tolist() == [[[2, 2], [2, 2]]]

@@ -16,30 +16,7 @@ from torch.utils.data import DataLoader
 from radocc.data.pretrain import IGNORE, ImageSegDataset, check_pretrain_labels
 from radocc.models import ModelConfig
 from radocc.models.pretrain import SegmentationNet, check_lift_pretrainable
-
-
-def lift_depth_targets(depth: Tensor, feat_hw: tuple[int, int], depth_min: float, depth_max: float,
-                       depth_step: float) -> Tensor:
-    """Per feature pixel of the lift, the depth bin of the nearest surface in its patch of a z-depth map,
-    as :func:`radocc.engine.module.depth_targets` takes the nearest LiDAR return in it.
-
-    Args:
-        depth: (B, H, W) z-depth in metres (inf = sky, 0 = outside the image, as :class:`ImageSegDataset`).
-        feat_hw: (h, w) of the lift's features; each takes the (ceil(H / h), ceil(W / w)) patch at its place
-            (the last row / column of patches may be cut by the image's edge).
-    Returns:
-        (B, h, w) int64 bins of ``arange(depth_min, depth_max, depth_step)``; -1 where no pixel of the patch
-        has a surface in that range.
-    """
-    from radocc.ops.depth import depth_bin_index
-
-    h, w = feat_hw
-    kh, kw = -(-depth.shape[-2] // h), -(-depth.shape[-1] // w)
-    inside = (depth >= depth_min) & (depth < depth_max)
-    near = -F.max_pool2d(-torch.where(inside, depth, torch.inf)[:, None], (kh, kw), ceil_mode=True)[:, 0]
-    if tuple(near.shape[-2:]) != (h, w):
-        raise ValueError(f"a {tuple(depth.shape[-2:])} depth map does not tile into the lift's {feat_hw} feature pixels")
-    return depth_bin_index(torch.where(torch.isfinite(near), near, 0.0), depth_min, depth_max, depth_step)
+from radocc.ops.depth import patch_depth_bins
 
 
 def pretrain_loss(out: dict[str, Tensor], batch: dict[str, Tensor], depth_range: tuple[float, float],
@@ -49,7 +26,7 @@ def pretrain_loss(out: dict[str, Tensor], batch: dict[str, Tensor], depth_range:
     ``loss_depth``: L1 between predicted and true log z-depth at the pixels whose surface lies within
     ``depth_range`` (the student's depth bins), times ``depth_weight``; with a lift depth head,
     ``loss_lift_depth``: the student's depth loss (:func:`radocc.engine.module.depth_loss`) of its depth
-    distribution against :func:`lift_depth_targets` (bins of ``depth_step``), times ``lift_depth_weight``;
+    distribution against :func:`radocc.ops.depth.patch_depth_bins` (bins of ``depth_step``), times ``lift_depth_weight``;
     ``loss``: their sum."""
     losses = {"loss_seg": F.cross_entropy(out["logits"], batch["classes"], ignore_index=IGNORE)}
     if "lift_depth" in out and lift_depth_weight > 0:
@@ -58,7 +35,7 @@ def pretrain_loss(out: dict[str, Tensor], batch: dict[str, Tensor], depth_range:
         if depth_step is None:
             raise ValueError("a lift depth loss needs the depth bins' step ([student] depth_step)")
         probs = out["lift_depth"]
-        bins = lift_depth_targets(batch["depth"], tuple(probs.shape[-2:]), *depth_range, depth_step)
+        bins = patch_depth_bins(batch["depth"], tuple(probs.shape[-2:]), *depth_range, depth_step)
         losses["loss_lift_depth"] = lift_depth_weight * depth_loss(probs[:, None], bins[:, None])
     if "log_depth" in out and depth_weight > 0:
         d = batch["depth"]
@@ -159,7 +136,7 @@ def evaluate_pretrain(ckpt: str | Path, index: str | Path | dict, split: str = "
     """Pixel IoU per class (Occ3D classes 0-16 and sky) of a pretraining checkpoint over a split's
     camera images at the preset's input size (no augmentation); mIoU over the classes present. With a
     lift depth head also ``lift_depth_within_1m``: the share (%) of the feature pixels with a surface in
-    range whose most likely bin lies within 1 m of :func:`lift_depth_targets`' (``lift_depth_pixels`` of them)."""
+    range whose most likely bin lies within 1 m of :func:`radocc.ops.depth.patch_depth_bins`' (``lift_depth_pixels`` of them)."""
     from tqdm import tqdm
 
     from radocc.data.index import load_index
@@ -185,7 +162,7 @@ def evaluate_pretrain(ckpt: str | Path, index: str | Path | dict, split: str = "
         m = item["classes"] >= 0
         conf += torch.bincount(item["classes"][m] * n + pred[m], minlength=n * n).view(n, n)
         if lift:
-            bins = lift_depth_targets(item["depth"][None], tuple(out["lift_depth"].shape[-2:]), s.depth_min,
+            bins = patch_depth_bins(item["depth"][None], tuple(out["lift_depth"].shape[-2:]), s.depth_min,
                                       s.depth_max, s.depth_step)
             has = bins >= 0
             off = (out["lift_depth"].argmax(1) - bins).abs()[has].double() * s.depth_step

@@ -8,11 +8,12 @@ target. These functions make those targets from points already in the (BEV-augme
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from radocc.ops.grid import float32_geometry
 
-__all__ = ["project_points", "depth_map_from_points", "pixel_maps_from_points", "depth_bin_index"]
+__all__ = ["project_points", "depth_map_from_points", "pixel_maps_from_points", "depth_bin_index", "patch_depth_bins"]
 
 
 @float32_geometry
@@ -115,3 +116,25 @@ def depth_bin_index(depth: Tensor, depth_min: float, depth_max: float, depth_ste
     k = torch.floor((depth - depth_min) / depth_step).long()
     valid = (depth > 0) & (k >= 0) & (k < num)
     return torch.where(valid, k, torch.full_like(k, -1))
+
+
+def patch_depth_bins(depth: Tensor, feat_hw: tuple[int, int], depth_min: float, depth_max: float,
+                     depth_step: float) -> Tensor:
+    """Per feature pixel of a lift, the depth bin of the nearest surface in its patch of a dense z-depth map,
+    as :func:`depth_map_from_points` takes the nearest LiDAR return in it.
+
+    Args:
+        depth: (B, H, W) z-depth in metres (inf = sky, 0 = outside the image).
+        feat_hw: (h, w) of the lift's features; each takes the (ceil(H / h), ceil(W / w)) patch at its place
+            (the last row / column of patches may be cut by the image's edge).
+    Returns:
+        (B, h, w) int64 bins of ``arange(depth_min, depth_max, depth_step)``; -1 where no pixel of the patch
+        has a surface in that range.
+    """
+    h, w = feat_hw
+    kh, kw = -(-depth.shape[-2] // h), -(-depth.shape[-1] // w)
+    inside = (depth >= depth_min) & (depth < depth_max)
+    near = -F.max_pool2d(-torch.where(inside, depth, torch.inf)[:, None], (kh, kw), ceil_mode=True)[:, 0]
+    if tuple(near.shape[-2:]) != (h, w):
+        raise ValueError(f"a {tuple(depth.shape[-2:])} depth map does not tile into the lift's {feat_hw} feature pixels")
+    return depth_bin_index(torch.where(torch.isfinite(near), near, 0.0), depth_min, depth_max, depth_step)
