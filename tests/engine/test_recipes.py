@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from radocc.engine.module import (OccupancyModule, lidar_pixel_maps, oracle_logits, rendered_distillation,
+from radocc.engine.module import (OccupancyModule, lidar_pixel_maps, oracle_logits, render_grid, rendered_distillation,
                                   segments_on_grid)
 from radocc.engine.run import data_config, load_checkpoint, train
 from radocc.models.config import apply_recipe, load_config, load_recipe, recipe_names
@@ -93,6 +93,8 @@ def test_a_render_scale_draws_the_lidar_rays_on_a_coarse_grid(world):
     assert torch.allclose(depth[0], d2) and torch.equal(cls[0], torch.where(d2 > 0, c2, torch.zeros_like(c2)))
     full = lidar_pixel_maps(batch, (1.0, 45.0))[0]
     assert 0 < int((depth > 0).sum()) < int((full > 0).sum())
+    given = lidar_pixel_maps(batch, (1.0, 45.0), 0.5, render_grid(batch, 0.5))  # the caller's grid: the same maps
+    assert torch.equal(given[0], depth) and torch.equal(given[1], cls)
     rd = rendered_distillation(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lambda_rdc=1.0)))
     rd.keep_renders = True
     labels = oracle_logits(batch["semantics"], 18)

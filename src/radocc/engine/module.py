@@ -148,7 +148,8 @@ def segments_on_grid(segments: Tensor, hw: tuple[int, int]) -> Tensor:
     return segments[..., rows[:, None], cols]
 
 
-def lidar_pixel_maps(batch: dict, depth_range: tuple[float, float], render_scale: float = 1.0) -> tuple[Tensor, Tensor]:
+def lidar_pixel_maps(batch: dict, depth_range: tuple[float, float], render_scale: float = 1.0,
+                     grid: tuple[Tensor, tuple[int, int]] | None = None) -> tuple[Tensor, Tensor]:
     """Per pixel of every augmented image (or of its render grid), the z-depth and lidarseg class of the
     nearest keyframe LiDAR return (the rays' own ``img_aug`` / ``bda``): the authors' ``render_gt_depth``
     and ``img_semantic``.
@@ -158,6 +159,7 @@ def lidar_pixel_maps(batch: dict, depth_range: tuple[float, float], render_scale
             them, ``lidarseg_points`` / ``lidarseg_labels`` (the keyframe sweep, 16 classes, 0 = ignore).
         depth_range: [min, max) z-depth a return must have (the authors: BEVDet's 1-45 m).
         render_scale: the grid per side as a fraction of the images (:func:`render_grid`).
+        grid: that grid when the caller has made it (``render_grid(batch, render_scale)``), else made here.
     Returns:
         depth: (B, N, H', W') metres, 0 where no return in range; cls: (B, N, H', W') int64 1..16,
         0 = none; (H', W') the images' size at ``render_scale = 1``.
@@ -166,7 +168,7 @@ def lidar_pixel_maps(batch: dict, depth_range: tuple[float, float], render_scale
     """
     from radocc.ops.depth import pixel_maps_from_points
 
-    img_aug, image_hw = render_grid(batch, render_scale)
+    img_aug, image_hw = render_grid(batch, render_scale) if grid is None else grid
     depths, classes = [], []
     for i in range(batch["images"].shape[0]):
         if "lidarseg_points" in batch:
@@ -426,10 +428,10 @@ def rendered_losses(distill: RenderedDistillation, cfg: ModelConfig, batch: dict
     and the LiDAR depth/class targets when the render supervision is on (:func:`lidar_pixel_maps`)."""
     t, s = cfg.train, cfg.student
     lidar_depth = lidar_class = mask = None
-    if t.ray_pixels == "lidar" or distill.lambda_render_depth > 0 or distill.lambda_render_sem > 0:
-        lidar_depth, lidar_class = lidar_pixel_maps(batch, (s.depth_min, s.depth_max), t.render_scale)
-        mask = lidar_depth > 0 if t.ray_pixels == "lidar" else None
     img_aug, hw = render_grid(batch, t.render_scale)
+    if t.ray_pixels == "lidar" or distill.lambda_render_depth > 0 or distill.lambda_render_sem > 0:
+        lidar_depth, lidar_class = lidar_pixel_maps(batch, (s.depth_min, s.depth_max), t.render_scale, (img_aug, hw))
+        mask = lidar_depth > 0 if t.ray_pixels == "lidar" else None
     segments = batch.get("segments")
     return distill(teacher_logits, student_logits, batch["K"], batch["cam2ego"], hw, img_aug, batch["bda"],
                    segments=None if segments is None else segments_on_grid(segments, hw), pixel_mask=mask,
