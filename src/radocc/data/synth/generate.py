@@ -248,7 +248,7 @@ _TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibra
 
 
 def _one_thread() -> None:
-    torch.set_num_threads(1)  # a worker per core: the ray casts in numpy / torch are single-threaded anyway
+    torch.set_num_threads(1)  # a worker per core: one process keeps 1.2 cores busy (measured: 23 s user in 19.6 s)
 
 
 @dataclass(frozen=True)
