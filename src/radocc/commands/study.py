@@ -38,10 +38,11 @@ def run(args: argparse.Namespace) -> int:
           f"2-core CPU for what is not cached ({', '.join(k for k, _ in todo) or 'nothing'}){here}", flush=True)
     t0 = time.perf_counter()
     if not (world / VERSION / "scene.json").exists():
-        p = PRESETS[args.world_preset]
-        print(f"generating the {args.world_preset} world ({p.scenes} scenes x {p.frames} frames, {p.val_scenes} held out, "
+        preset = args.world_preset or (args.config if args.config in PRESETS else "study")
+        p = PRESETS[preset]
+        print(f"generating the {preset} world ({p.scenes} scenes x {p.frames} frames, {p.val_scenes} held out, "
               f"{p.image[0]} x {p.image[1]} cameras) in {world}", flush=True)
-        synthesize(world, preset=args.world_preset, seed=args.seed, progress=not args.quiet, workers=args.workers)
+        synthesize(world, preset=preset, seed=args.seed, progress=not args.quiet, workers=args.workers)
         print(f"  world in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
     if not (world / "index.json").exists():
         build_index(world, VERSION, out=world / "index.json", progress=False)
@@ -124,9 +125,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--steps", type=int, default=None, help="training steps per model (default: the preset's; a variant that sets max_steps keeps its own)")
     p.add_argument("--seed", type=int, default=0, help="the world's seed")
-    p.add_argument("--world-preset", default="study", choices=("study", "study_wide", "study_hr"),
-                   help="the `radocc synth` preset of the world generated when it is absent (study_hr with "
-                        "--config study_hr)")
+    p.add_argument("--world-preset", default=None, choices=("study", "study_wide", "study_hr"),
+                   help="the `radocc synth` preset of the world generated when it is absent (default: the --config "
+                        "name where it is a world preset, so study_hr for --config study_hr; else study)")
     p.add_argument("--workers", type=int, default=1, help="scenes of the world made at once, a process each")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--table", default="study", help="table file stem in OUT")

@@ -17,6 +17,7 @@ real Occ3D file); keyframes at 2 Hz; all sensors synchronised at the keyframe ti
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -251,21 +252,6 @@ def _one_thread() -> None:
     torch.set_num_threads(1)  # a worker per core: one process keeps 1.2 cores busy (measured: 23 s user in 19.6 s)
 
 
-@dataclass(frozen=True)
-class _SceneJob:
-    """One scene of :func:`synthesize`: writes its files and its part (tables, class counts, frame times)."""
-
-    out: str
-    cfg: Preset
-    seed: int
-    frames: int
-    part_key: dict
-
-    def __call__(self, si: int, bar=None) -> int:
-        _synth_scene(Path(self.out), self.cfg, self.seed, si, self.frames, self.part_key, bar)
-        return si
-
-
 def _synth_scene(out: Path, cfg: Preset, seed: int, si: int, frames: int, part_key: dict, bar=None) -> None:
     """Generate scene ``si`` into ``out`` and leave its tables in ``out/.synth-parts/scene-<si>.json``."""
     import time
@@ -476,13 +462,14 @@ def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = 
     parts = out / ".synth-parts"
     parts.mkdir(parents=True, exist_ok=True)
     part_key = {"seed": seed, "frames": frames, "preset": repr(cfg), "version": VERSION}
-    todo = []
+    done_parts: dict[int, dict] = {}  # the scenes an earlier sitting finished, read once
     for si in range(scenes):
         part = parts / f"scene-{si:04d}.json"
-        if not (part.exists() and json.loads(part.read_text())["key"] == part_key):
-            todo.append(si)
-    bar.update((scenes - len(todo)) * frames)
-    job = _SceneJob(str(out), cfg, seed, frames, part_key)
+        if part.exists() and (done := json.loads(part.read_text()))["key"] == part_key:
+            done_parts[si] = done
+    todo = [si for si in range(scenes) if si not in done_parts]
+    bar.update(len(done_parts) * frames)
+    job = functools.partial(_synth_scene, out, cfg, seed, frames=frames, part_key=part_key)
     if workers > 1 and len(todo) > 1:
         import multiprocessing
 
@@ -491,9 +478,9 @@ def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = 
                 bar.update(frames)
     else:
         for si in todo:
-            job(si, bar)
+            job(si, bar=bar)
     for si in range(scenes):  # the tables in scene order, however the scenes were made
-        done = json.loads((parts / f"scene-{si:04d}.json").read_text())
+        done = done_parts.get(si) or json.loads((parts / f"scene-{si:04d}.json").read_text())
         for name, rows in done["tables"].items():
             T[name].extend(rows)
         class_counts += np.asarray(done["class_counts"], np.int64)
