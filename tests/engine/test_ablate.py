@@ -334,7 +334,7 @@ def test_study_estimates_every_variant_from_a_measured_stage_time():
 def test_study_estimate_counts_each_pretraining_and_a_variants_own_length(tmp_path):
     """A variant with its own [pretrain] table needs its own pretraining even where the preset's is
     cached; a variant of its own length counts in proportion to the preset's; the teacher (and its
-    pretraining) only where a variant distils."""
+    pretraining) only where a variant distils and no teacher checkpoint is given."""
     from radocc.commands.ablate import pretrain_ckpt
     from radocc.commands.study import stages_to_run
     from radocc.models import load_config
@@ -355,6 +355,9 @@ def test_study_estimate_counts_each_pretraining_and_a_variants_own_length(tmp_pa
     preset_ckpt.unlink()
     assert stages_to_run(base, ["prob_kd"], variants, ["0", "1"], out, world) == [
         ("world", 1), ("pretrain", 1), ("teacher", 1), ("distill", 1.0), ("distill", 1.0)]
+    # a teacher checkpoint given (radocc study --teacher): no teacher stage, the students' pretraining still
+    assert stages_to_run(base, ["prob_kd"], variants, ["0", "1"], out, world, teacher=str(tmp_path / "t.ckpt")) == [
+        ("world", 1), ("pretrain", 1), ("distill", 1.0), ("distill", 1.0)]
 
 
 def test_study_estimate_scales_by_the_runs_cached_on_this_machine(tmp_path):

@@ -50,6 +50,22 @@ def test_every_preset_builds_and_gives_logits_of_the_grid(preset):
     assert tout["logits"].shape == (1, 18, X, Y, Z)
 
 
+def test_a_teacher_sees_a_larger_batch_at_its_own_camera_size():
+    # a 32 x 48 teacher given a student's 64 x 96 batch: exactly its output on the images loaded at
+    # 32 x 48 (each 2 x 2 block averaged, the pixel transform halved), history frames too
+    cfg = _small("tiny", history=1)
+    cfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, image_size=(32, 48)))
+    torch.manual_seed(0)
+    te = FusionTeacher(cfg).eval()
+    big = _inputs(h=64, w=96, history=1)
+    small = dict(big, images=big["images"].reshape(1, 6, 3, 32, 2, 48, 2).mean((-3, -1)),
+                 history_images=big["history_images"].reshape(1, 1, 6, 3, 32, 2, 48, 2).mean((-3, -1)),
+                 img_aug=torch.diag(torch.tensor([0.5, 0.5, 1.0])) @ big["img_aug"])
+    with torch.no_grad():
+        a, b = te([_points()], **big), te([_points()], **small)
+    assert torch.allclose(a["logits"], b["logits"], atol=1e-5) and torch.allclose(a["features"], b["features"], atol=1e-5)
+
+
 @pytest.mark.parametrize("decoder", ["ssc", "bev", "bev_unet"])
 def test_gradients_reach_every_trainable_parameter(decoder):
     cfg = _small("tiny", history=1, decoder=decoder)

@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from radocc.data.cameras import camera_to_ego, nuscenes_rig
-from radocc.ops import VoxelGrid, generate_rays, ray_aabb_intersect, rays_from_pixels, sample_pixels, scale_image_grid
+from radocc.ops import (VoxelGrid, generate_rays, ray_aabb_intersect, rays_from_pixels, resize_images, sample_pixels,
+                        scale_image_grid)
 
 
 def _project(points_ego, K, cam2ego):
@@ -85,6 +86,49 @@ def test_a_coarse_render_grid_sees_what_its_pixel_centres_cover_in_the_image(sca
     for bad in (0.0, -0.5, 1.5):
         with pytest.raises(ValueError, match=r"render scale must be in \(0, 1\]"):
             scale_image_grid(A, (96, 264), bad)
+
+
+def test_resized_images_average_each_block_and_their_pixels_see_the_same_points():
+    # a 2x reduction averages each 2 x 2 block (what loading the image at half size gives); a point of
+    # the world lands in the resized image at its old pixel coordinates x (W'/W, H'/H)
+    g = torch.Generator().manual_seed(0)
+    img = torch.rand(2, 6, 3, 8, 12, generator=g, dtype=torch.float64)
+    K, T = nuscenes_rig(8, 12)
+    A = _img_aug(1.07, 4.0, True, (1.0, 0.5), 12)[None, None].expand(2, 6, 3, 3)
+    small, As = resize_images(img, A, (4, 6))
+    assert small.shape == (2, 6, 3, 4, 6) and As.shape == A.shape
+    blocks = img.reshape(2, 6, 3, 4, 2, 6, 2).mean((-3, -1))
+    assert torch.allclose(small, blocks)
+    pts = torch.tensor([[10.0, 1.0, 0.5], [6.0, -2.0, 1.2]], dtype=torch.float64)
+    uv, _ = _project(pts, (A[0, 0].double() @ K[0].double()), T[0].double())
+    uv_small, _ = _project(pts, (As[0, 0].double() @ K[0].double()), T[0].double())
+    assert torch.allclose(uv_small, uv * 0.5)
+    # any size (not a multiple) is bilinear at the new pixel centres; no img_aug is the identity's
+    odd, Ai = resize_images(img[0], None, (5, 7))
+    assert odd.shape == (6, 3, 5, 7) and torch.allclose(Ai, torch.diag(torch.tensor([7 / 12, 5 / 8, 1.0])).double())
+    # the same size passes the very tensors; a bad size or a tensor without (C, H, W) is refused
+    same, A2 = resize_images(img, A, (8, 12))
+    assert same is img and A2 is A
+    for bad in ((0, 6), (4, -1)):
+        with pytest.raises(ValueError, match="positive"):
+            resize_images(img, A, bad)
+    with pytest.raises(ValueError, match=r"\(\.\.\., C, H, W\)"):
+        resize_images(torch.rand(8, 12), None, (4, 6))
+
+
+def test_resized_images_are_those_the_data_pipeline_loads_at_that_size():
+    # the teacher at 96 x 264 beside a 192 x 528 student: resizing the student's (eval) images equals
+    # warping the original image straight to the teacher's size, as its own data pipeline would
+    from radocc.data.augment import sample_image_aug, warp_image
+
+    g = torch.Generator().manual_seed(1)
+    raw = torch.rand(3, 24, 66, generator=g)
+    big = torch.from_numpy(sample_image_aug(None, (24, 66), (12, 66))).float()  # width kept, bottom crop
+    small_direct = torch.from_numpy(sample_image_aug(None, (24, 66), (6, 33))).float()
+    hi = warp_image(raw, big, (12, 66))
+    lo, A = resize_images(hi[None], big[None], (6, 33))
+    assert torch.allclose(A[0], small_direct, atol=1e-6)
+    assert torch.allclose(lo[0], warp_image(raw, small_direct, (6, 33)), atol=1e-6)
 
 
 def test_sample_pixels_count_distinct_and_mask():

@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     names = ablate.variant_names(args.variants, variants, groups)
     seeds = args.seeds.split(",")
     base = load_config(args.config)
-    todo = stages_to_run(base, names, variants, seeds, out, world, args.steps)
+    todo = stages_to_run(base, names, variants, seeds, out, world, args.steps, args.teacher)
     est = sum(STAGE_MINUTES[k] * n for k, n in todo)
     speed = measured_speed(out, variants, base.train.max_steps)
     here = (f"; the {speed[1]} run(s) cached in {out} took {speed[0]:.2f}x that, so about {est * speed[0]:.0f} min here"
@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     if not (world / "index.json").exists():
         build_index(world, VERSION, out=world / "index.json", progress=False)
     ns = argparse.Namespace(variants=args.variants, seeds=args.seeds, world=str(world), eval_index=None, split="val",
-                            teacher=None, out=str(out), config=args.config, steps=args.steps, threads=args.threads,
+                            teacher=args.teacher, out=str(out), config=args.config, steps=args.steps, threads=args.threads,
                             table=args.table, variants_file=args.variants_file, quiet=args.quiet, cached_only=False,
                             pretrain=True)
     rc = ablate.run(ns)
@@ -56,11 +56,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out: Path, world: Path,
-                  steps: int | None = None) -> list[tuple[str, float]]:
+                  steps: int | None = None, teacher: str | None = None) -> list[tuple[str, float]]:
     """The stages a sitting will run that are not cached, each as (STAGE_MINUTES key, multiple): the
     world; each distinct pretraining the sitting's students (every one pretrained, a variant's own
     ``pretrain`` table giving its own) and the teacher (the preset's) use; the teacher when a variant
-    distils and OUT/teacher holds none trained for this preset at ``steps`` (default the preset's); each
+    distils, no ``teacher`` checkpoint is given and OUT/teacher holds none trained for this preset at
+    ``steps`` (default the preset's); each
     run not cached with its resolved config, a variant with its own ``max_steps`` in proportion to the
     preset's."""
     from radocc.commands import ablate
@@ -72,9 +73,9 @@ def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out:
     t_steps = steps or base.train.max_steps
     pre = ablate.pretrained_variants(variants)
     runs = [(n, s) for n in names for s in seeds if not ablate.is_cached_run(base, n, pre[n], int(s), t_steps, world, out)]
-    teacher = out / "teacher" / "last.ckpt"
-    needs_teacher = any(ablate.distils(n, variants) for n in names) and ablate.teacher_status(
-        teacher, ablate.shared_teacher_config(base, t_steps, True, out), t_steps) != "done"
+    shared = out / "teacher" / "last.ckpt"
+    needs_teacher = teacher is None and any(ablate.distils(n, variants) for n in names) and ablate.teacher_status(
+        shared, ablate.shared_teacher_config(base, t_steps, True, out), t_steps) != "done"
     users = [pre[n] for n, _ in runs]
     pretrainings = {ablate.pretrain_ckpt(base, v, out)[1] for v in users + ([{"pretrain": True}] if needs_teacher else [])}
     todo += [("pretrain", 1) for ckpt in sorted(pretrainings) if not ckpt.exists()]
@@ -129,6 +130,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="the `radocc synth` preset of the world generated when it is absent (default: the --config "
                         "name where it is a world preset, so study_hr for --config study_hr; else study)")
     p.add_argument("--workers", type=int, default=1, help="scenes of the world made at once, a process each")
+    p.add_argument("--teacher", default=None,
+                   help="a trained teacher checkpoint to distil from instead of OUT/teacher's (e.g. the study world's "
+                        "for the study_hr world: it sees the students' images at its own camera size)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--table", default="study", help="table file stem in OUT")
     p.add_argument("--variants-file", default=str(default_file))

@@ -12,7 +12,7 @@ from torch import Tensor
 from radocc.models.config import ModelConfig
 from radocc.models.layers import build_decoder, conv3d_block
 from radocc.models.student import CameraStudent
-from radocc.ops import VoxelGrid
+from radocc.ops import VoxelGrid, resize_images
 from radocc.ops.voxel_pool import voxel_pool
 
 
@@ -58,7 +58,10 @@ class SecondEncoder(nn.Module):
 class FusionTeacher(nn.Module):
     """Multi-modal teacher; ``use_camera=False`` gives the LiDAR-only variant.
 
-    ``forward(points, images=None, ...)`` returns ``logits`` and ``features`` like the student.
+    ``forward(points, images=None, ...)`` returns ``logits`` and ``features`` like the student. The camera
+    branch sees the images at its own ``[student] image_size``: images of another size (a student's batch
+    at twice the teacher's camera resolution) are resized to it first, ``img_aug`` with them
+    (:func:`radocc.ops.resize_images`); at its size they pass as they are.
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
@@ -91,6 +94,10 @@ class FusionTeacher(nn.Module):
         if self.use_camera:
             if images is None:
                 raise ValueError("this teacher fuses cameras: pass images and camera geometry (or use_camera=false)")
+            size = self.camera.image_size
+            if tuple(images.shape[-2:]) != size and history_images is not None:
+                history_images, _ = resize_images(history_images, None, size)
+            images, img_aug = resize_images(images, img_aug, size)
             cam = self.camera(images, K, cam2ego, img_aug, bda, history_images, history_poses)["features"]
             x = torch.cat([x, cam], 1)
         feats = self.fusion(x)

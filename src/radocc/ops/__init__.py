@@ -8,6 +8,7 @@ from radocc.ops.rays import (
     ray_aabb_intersect,
     ray_depth_scale,
     rays_from_pixels,
+    resize_images,
     sample_pixels,
     scale_image_grid,
 )
@@ -31,7 +32,7 @@ from radocc.ops.samplers import (
 
 __all__ = [
     "VoxelGrid", "Rays", "generate_rays", "pixel_to_ray", "ray_aabb_intersect", "rays_from_pixels",
-    "sample_pixels", "scale_image_grid", "RaySamples", "sample_uniform", "sample_fixed", "authors_num_samples",
+    "sample_pixels", "scale_image_grid", "resize_images", "RaySamples", "sample_uniform", "sample_fixed", "authors_num_samples",
     "authors_step", "traverse_voxels", "ray_depth_scale", "RenderOutput",
     "VolumeRenderer", "make_samples", "packed_to_padded", "render_samples", "render_volume",
     "render_weight_from_density", "density_from_labels", "density_from_logits",

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from radocc.ops.grid import VoxelGrid
@@ -256,6 +257,39 @@ def scale_image_grid(img_aug: Tensor | None, image_hw: tuple[int, int], scale: f
         img_aug = torch.eye(3).expand(*batch_shape, 3, 3)
     s = torch.diag(torch.tensor([ws / w, hs / h, 1.0], dtype=img_aug.dtype, device=img_aug.device))
     return s @ img_aug, (hs, ws)
+
+
+def resize_images(images: Tensor, img_aug: Tensor | None, size: tuple[int, int]) -> tuple[Tensor, Tensor | None]:
+    """Camera images resized to ``size``, with the pixel transform that goes with them.
+
+    Bilinear, ``align_corners=False`` and no antialiasing: the resampling of the data pipeline's warp
+    (``grid_sample`` at the new pixels' centres), so a 2x reduction averages each 2 x 2 block and equals
+    loading the original images at ``size`` directly. For a model trained at another camera size than
+    the batch's (a teacher at 96 x 264 beside a 192 x 528 student). Same size: the inputs unchanged.
+
+    Args:
+        images: (..., C, H, W) augmented images (any leading dims, e.g. (B, N)).
+        img_aug: (..., 3, 3) original-image -> augmented-image pixels, or None (identity).
+        size: (H', W') wanted.
+    Returns:
+        images: (..., C, H', W'); img_aug: (..., 3, 3) original-image -> resized pixels (``diag(W'/W, H'/H, 1)``
+        applied after ``img_aug``; the identity's when ``img_aug`` is None).
+    Raises:
+        ValueError if ``size`` is not two positive ints or images has fewer than 3 dims.
+    """
+    hs, ws = (int(v) for v in size)
+    if hs < 1 or ws < 1 or images.dim() < 3:
+        raise ValueError(f"resize_images needs (..., C, H, W) images and a positive (H, W), got {tuple(images.shape)} "
+                         f"and {tuple(size)}")
+    h, w = images.shape[-2:]
+    if (h, w) == (hs, ws):
+        return images, img_aug
+    flat = images.reshape(-1, *images.shape[-3:])
+    out = F.interpolate(flat, size=(hs, ws), mode="bilinear", align_corners=False, antialias=False)
+    if img_aug is None:
+        img_aug = torch.eye(3, dtype=images.dtype, device=images.device).expand(*images.shape[:-3], 3, 3)
+    s = torch.diag(torch.tensor([ws / w, hs / h, 1.0], dtype=img_aug.dtype, device=img_aug.device))
+    return out.reshape(*images.shape[:-2], hs, ws), s @ img_aug
 
 
 def ray_depth_scale(rays: Rays, cam2ego: Tensor, bda: Tensor | None = None) -> Tensor:
