@@ -282,3 +282,15 @@ def test_cli_reports_errors_in_one_line_with_exit_code_2(tmp_path, capsys):
     assert main(["eval", "--ckpt", str(tmp_path / "none.ckpt"), "--data", str(tmp_path / "i.json")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("radocc eval: error: ") and "checkpoint not found" in err and "Traceback" not in err
+
+
+def test_study_refuses_a_teacher_that_is_not_there_before_writing_anything(tmp_path):
+    # `radocc ablate` trains a teacher at a --teacher path that holds none; `radocc study --teacher` is
+    # for a trained one, so a typo must not start a new teacher (nor a world) in OUT
+    from radocc.cli import main
+
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit, match="--teacher .*missing.ckpt: no such checkpoint"):
+        main(["study", "--out", str(out), "--config", "study_hr", "--variants", "prob_kd", "--seeds", "0",
+              "--teacher", str(tmp_path / "missing.ckpt")])
+    assert not out.exists()

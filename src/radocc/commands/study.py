@@ -24,6 +24,8 @@ def run(args: argparse.Namespace) -> int:
     from radocc.models import load_config
 
     out = Path(args.out)
+    if args.teacher and not Path(args.teacher).is_file():  # ablate would train a new teacher at that path
+        raise SystemExit(f"radocc study: --teacher {args.teacher}: no such checkpoint (nothing written)")
     world = Path(args.world) if args.world else out / "world"
     variants, groups = ablate.load_variants(args.variants_file)
     names = ablate.variant_names(args.variants, variants, groups)

@@ -95,7 +95,7 @@ class FusionTeacher(nn.Module):
             if images is None:
                 raise ValueError("this teacher fuses cameras: pass images and camera geometry (or use_camera=false)")
             size = self.camera.image_size
-            if tuple(images.shape[-2:]) != size and history_images is not None:
+            if history_images is not None:
                 history_images, _ = resize_images(history_images, None, size)
             images, img_aug = resize_images(images, img_aug, size)
             cam = self.camera(images, K, cam2ego, img_aug, bda, history_images, history_poses)["features"]
