@@ -251,12 +251,20 @@ def scale_image_grid(img_aug: Tensor | None, image_hw: tuple[int, int], scale: f
         return img_aug, tuple(image_hw)
     h, w = image_hw
     hs, ws = max(1, round(h * scale)), max(1, round(w * scale))
+    if img_aug is None and batch_shape is None:
+        raise ValueError("scale_image_grid: img_aug None needs batch_shape (B, N)")
+    return _rescaled_aug(img_aug, (h, w), (hs, ws), batch_shape), (hs, ws)
+
+
+def _rescaled_aug(img_aug: Tensor | None, hw: tuple[int, int], new_hw: tuple[int, int], batch_shape, dtype=None,
+                  device=None) -> Tensor:
+    """``diag(W'/W, H'/H, 1) @ img_aug``: original-image pixels -> pixels of the same image at (H', W');
+    ``img_aug`` None is the identity of ``batch_shape`` (of ``dtype`` / ``device``)."""
     if img_aug is None:
-        if batch_shape is None:
-            raise ValueError("scale_image_grid: img_aug None needs batch_shape (B, N)")
-        img_aug = torch.eye(3).expand(*batch_shape, 3, 3)
+        img_aug = torch.eye(3, dtype=dtype, device=device).expand(*batch_shape, 3, 3)
+    (h, w), (hs, ws) = hw, new_hw
     s = torch.diag(torch.tensor([ws / w, hs / h, 1.0], dtype=img_aug.dtype, device=img_aug.device))
-    return s @ img_aug, (hs, ws)
+    return s @ img_aug
 
 
 def resize_images(images: Tensor, img_aug: Tensor | None, size: tuple[int, int]) -> tuple[Tensor, Tensor | None]:
@@ -286,10 +294,8 @@ def resize_images(images: Tensor, img_aug: Tensor | None, size: tuple[int, int])
         return images, img_aug
     flat = images.reshape(-1, *images.shape[-3:])
     out = F.interpolate(flat, size=(hs, ws), mode="bilinear", align_corners=False, antialias=False)
-    if img_aug is None:
-        img_aug = torch.eye(3, dtype=images.dtype, device=images.device).expand(*images.shape[:-3], 3, 3)
-    s = torch.diag(torch.tensor([ws / w, hs / h, 1.0], dtype=img_aug.dtype, device=img_aug.device))
-    return out.reshape(*images.shape[:-2], hs, ws), s @ img_aug
+    aug = _rescaled_aug(img_aug, (h, w), (hs, ws), images.shape[:-3], images.dtype, images.device)
+    return out.reshape(*images.shape[:-2], hs, ws), aug
 
 
 def ray_depth_scale(rays: Rays, cam2ego: Tensor, bda: Tensor | None = None) -> Tensor:
