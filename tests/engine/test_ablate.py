@@ -362,11 +362,12 @@ def test_study_estimate_counts_each_pretraining_and_a_variants_own_length(tmp_pa
 
 def test_study_estimate_scales_by_the_runs_cached_on_this_machine(tmp_path):
     """The time printed up front is rescaled by how long this machine took for the runs already
-    cached: the median over finished runs of measured / expected minutes, each run's expected time
-    from its kind and its own steps; resumed runs, unknown variants and unreadable files are left out."""
+    cached: per stage kind, the median over its finished runs of measured / expected minutes, each
+    run's expected time from its kind and its own steps (a kind without runs at the median of all);
+    resumed runs, unknown variants and unreadable files are left out."""
     import json
 
-    from radocc.commands.study import STAGE_MINUTES, measured_speed
+    from radocc.commands.study import STAGE_MINUTES, local_minutes, measured_speed
 
     variants, _ = load_variants(VARIANTS)
     assert measured_speed(tmp_path, variants, 1100) is None
@@ -385,8 +386,15 @@ def test_study_estimate_scales_by_the_runs_cached_on_this_machine(tmp_path):
     run("no_such_variant", 1.0)
     (tmp_path / "runs" / "broken-s0").mkdir()
     (tmp_path / "runs" / "broken-s0" / "run.json").write_text("{not json")
-    ratio, n = measured_speed(tmp_path, variants, 1100)
-    assert n == 3 and abs(ratio - 2.0) < 1e-12
+    speed = measured_speed(tmp_path, variants, 1100)
+    assert set(speed) == {"baseline", "distill", "distill_authors", "all"}
+    assert speed["baseline"] == (2.0, 1) and speed["distill"] == (1.5, 1)
+    assert speed["distill_authors"][1] == 1 and abs(speed["distill_authors"][0] - 3.0) < 1e-12
+    assert speed["all"][1] == 3 and abs(speed["all"][0] - 2.0) < 1e-12
+    # each stage at its own kind's ratio; a kind with no run cached (the teacher) at the median of all
+    todo = [("distill", 1.0), ("distill_authors", 0.5), ("teacher", 1)]
+    want = 1.5 * STAGE_MINUTES["distill"] + 3.0 * STAGE_MINUTES["distill_authors"] / 2 + 2.0 * STAGE_MINUTES["teacher"]
+    assert abs(local_minutes(todo, speed) - want) < 1e-9
 
 
 def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, capsys):

@@ -34,8 +34,11 @@ def run(args: argparse.Namespace) -> int:
     todo = stages_to_run(base, names, variants, seeds, out, world, args.steps, args.teacher)
     est = sum(STAGE_MINUTES[k] * n for k, n in todo)
     speed = measured_speed(out, variants, base.train.max_steps)
-    here = (f"; the {speed[1]} run(s) cached in {out} took {speed[0]:.2f}x that, so about {est * speed[0]:.0f} min here"
-            if speed and todo else "")
+    here = ""
+    if speed and todo:
+        kinds = ", ".join(f"{k} {r:.2f}x ({n})" for k, (r, n) in speed.items() if k != "all")
+        here = (f"; the {speed['all'][1]} run(s) cached in {out} took {kinds} that, so about "
+                f"{local_minutes(todo, speed):.0f} min here")
     print(f"radocc study: {len(names)} variant(s) x {len(seeds)} seed(s) in {out}; about {est:.0f} min on the reference "
           f"2-core CPU for what is not cached ({', '.join(k for k, _ in todo) or 'nothing'}){here}", flush=True)
     t0 = time.perf_counter()
@@ -88,16 +91,19 @@ def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out:
     return todo
 
 
-def measured_speed(out: Path, variants: dict, per: int) -> tuple[float, int] | None:
-    """How much slower than STAGE_MINUTES this machine trains, from the runs cached in OUT/runs: the
-    median over finished runs of a known variant of (train_seconds / 60) / (STAGE_MINUTES of its kind x
-    its steps / ``per``, the preset's steps, as ``stages_to_run`` counts them), with the number of runs
-    it rests on; None where OUT has none. A run resumed from a checkpoint is left out (its
-    ``train_seconds`` covers only the sitting that finished it)."""
+def measured_speed(out: Path, variants: dict, per: int) -> dict[str, tuple[float, int]] | None:
+    """How much slower than STAGE_MINUTES this machine trains, from the runs cached in OUT/runs: for
+    each STAGE_MINUTES kind that has finished runs of a known variant, the median over them of
+    (train_seconds / 60) / (STAGE_MINUTES of the kind x the run's steps / ``per``, the preset's steps,
+    as ``stages_to_run`` counts them), with the number of runs it rests on; under ``"all"`` the same
+    over every such run. None where OUT has none. Kinds keep their own ratio because they do not
+    scale alike from one preset to another (in the study_hr world a baseline took 2.8x its study-preset
+    minutes, Hinton KD 1.7x). A run resumed from a checkpoint is left out (its ``train_seconds`` covers
+    only the sitting that finished it)."""
     import json
     from statistics import median
 
-    ratios = []
+    ratios: dict[str, list[float]] = {}
     for path in sorted((Path(out) / "runs").glob("*/run.json")):
         try:
             meta = json.loads(path.read_text())  # its "config" is the resolved config as JSON text
@@ -107,8 +113,21 @@ def measured_speed(out: Path, variants: dict, per: int) -> tuple[float, int] | N
             continue
         if name not in variants or "resumed_at_step" in meta or steps <= 0 or secs <= 0:
             continue
-        ratios.append(secs / 60 / (STAGE_MINUTES[_stage_kind(variants[name])] * steps / per))
-    return (median(ratios), len(ratios)) if ratios else None
+        kind = _stage_kind(variants[name])
+        ratios.setdefault(kind, []).append(secs / 60 / (STAGE_MINUTES[kind] * steps / per))
+    if not ratios:
+        return None
+    speed = {k: (median(r), len(r)) for k, r in sorted(ratios.items())}
+    every = [x for r in ratios.values() for x in r]
+    speed["all"] = (median(every), len(every))
+    return speed
+
+
+def local_minutes(todo: list[tuple[str, float]], speed: dict[str, tuple[float, int]]) -> float:
+    """The minutes ``todo`` (as ``stages_to_run`` gives it) should take on this machine: each stage's
+    STAGE_MINUTES x its multiple x the measured ratio of its kind, or of all runs where its kind has
+    none cached (the world, pretraining and the teacher never do)."""
+    return sum(STAGE_MINUTES[k] * n * speed.get(k, speed["all"])[0] for k, n in todo)
 
 
 def _stage_kind(variant: dict) -> str:
