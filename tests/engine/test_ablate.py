@@ -60,6 +60,39 @@ def test_summary_is_mean_and_sample_std():
     assert "| rdc |  | 0 | 13.00 | +2.00 | 6.00 | +0.00 | - / 0% |" in table
 
 
+def test_summary_pairs_seeds_and_says_whether_a_mean_clears_the_baselines_two_std_bar():
+    # the study_hr world's dense rows (docs/results.md, twenty-seventh part): baseline 27.90 / 28.40 / 26.47
+    # (27.59 ± 1.00, bar 29.59), Hinton KD 29.98 / 29.00 / 28.09 (± 0.95 from these rounded values, 0.94 unrounded),
+    # the authors' recipe at seed 0 only
+    base = [27.90, 28.40, 26.47]
+    rows = {"baseline": [{"miou": v, "lidarseg_miou": 1.0, "seed": s} for s, v in enumerate(base)],
+            "prob_kd": [{"miou": v, "lidarseg_miou": 1.0, "seed": s} for s, v in enumerate([29.98, 29.00, 28.09])],
+            "authors_r50": [{"miou": 29.67, "lidarseg_miou": 1.0, "seed": 0}],
+            "seed9": [{"miou": 40.0, "lidarseg_miou": 1.0, "seed": 9}]}
+    table, out = summarize(rows, {n: {} for n in rows}, "val")
+    bm = sum(base) / 3
+    bsd = math.sqrt(sum((v - bm) ** 2 for v in base) / 2)
+    assert f"baseline + 2 std = {bm + 2 * bsd:.2f} ({bm:.2f} + 2 x {bsd:.2f}, 3 seeds)" in table
+    assert "baseline + 2 std = 29.59 (27.59 + 2 x 1.00, 3 seeds)" in table
+    d = [29.98 - 27.90, 29.00 - 28.40, 28.09 - 26.47]
+    assert out["prob_kd"]["paired_delta"] == pytest.approx(d)
+    dm = sum(d) / 3
+    assert out["prob_kd"]["paired_delta_mean"] == pytest.approx(dm)
+    assert out["prob_kd"]["paired_delta_std"] == pytest.approx(math.sqrt(sum((x - dm) ** 2 for x in d) / 2))
+    assert "| prob_kd |  | 0,1,2 | 29.02 ± 0.95 | +1.43 | 1.00 ± 0.00 | +1.43 ± 0.76 (3) | no |" in table
+    assert out["prob_kd"]["clears_2std"] is False
+    # one seed above the bar: said, with its seed count
+    assert "| authors_r50 |  | 0 | 29.67 | +2.08 | 1.00 | +1.77 (1) | yes (1 seed) |" in table
+    assert out["authors_r50"]["clears_2std"] is True
+    # no seed in common with the baseline: no paired delta
+    assert "| +12.41 | 1.00 | - | yes (1 seed) |" in table and out["seed9"]["paired_delta"] == []
+    assert "| baseline |  | 0,1,2 | 27.59 ± 1.00 | - | 1.00 ± 0.00 | - | - |" in table
+    # a single baseline seed has no std: no bar, no verdict
+    table, out = summarize({"baseline": rows["baseline"][:1], "prob_kd": rows["prob_kd"]}, {"baseline": {}, "prob_kd": {}}, "val")
+    assert "2 std =" not in table and out["prob_kd"]["clears_2std"] is None
+    assert "| +2.08 (1) | - |" in table
+
+
 def test_teacher_evaluation_is_cached_beside_it_until_it_or_the_index_changes(tmp_path, monkeypatch):
     import os
 
@@ -272,6 +305,20 @@ def test_study_pretrains_once_for_the_teacher_and_every_student(world, tmp_path,
     assert main(argv) == 0
     third = capsys.readouterr().out
     assert "rsc seed 0: cached" in third and "training" not in third and "pretraining" not in third
+    # --cached-only tabulates what is cached and trains nothing: seed 1 (never trained) is left out
+    table = (out / "study.md").read_text()
+    assert main(argv[:argv.index("--seeds") + 1] + ["0,1"] + argv[argv.index("--seeds") + 2:] + ["--cached-only"]) == 0
+    fourth = capsys.readouterr().out
+    assert "nothing trained" in fourth.splitlines()[0] and "training" not in fourth
+    assert not (out / "runs" / "rsc-s1").exists() and (out / "study.md").read_text() == table
+
+
+def test_study_cached_only_without_a_world_is_refused(tmp_path):
+    from radocc.cli import main
+
+    with pytest.raises(SystemExit, match="no world to tabulate"):
+        main(["study", "--out", str(tmp_path / "s"), "--cached-only", "--quiet"])
+    assert not (tmp_path / "s").exists()
 
 
 def test_a_cached_pretraining_of_another_world_is_refused(tmp_path):

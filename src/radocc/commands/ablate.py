@@ -411,7 +411,13 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
     """The mean ± std table of the runs per variant, with deltas against the baseline's mean and, given
     the ``teacher``'s evaluation, its row and the share of the baseline-to-teacher gap each variant
     closes, ``(variant - baseline) / (teacher - baseline)`` on the mean (Occ3D / lidarseg mIoU; "-"
-    where the teacher is not above the baseline)."""
+    where the teacher is not above the baseline).
+
+    Its last two columns answer whether a variant beats the baseline beyond seed noise: the paired
+    Occ3D mIoU delta, mean ± std over the seeds both have run (``variant[s] - baseline[s]``, their count
+    in brackets), and whether the variant's mean clears the baseline's mean by more than twice the
+    baseline's sample std over seeds (the bar, printed under the caption; "-" with under 2 baseline
+    seeds, the variant's seed count in brackets where it has fewer than the baseline)."""
     def ms(vals):
         vals = [v for v in vals if v == v]
         if not vals:
@@ -428,18 +434,24 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
     def diff(v, b):
         return f"{v - b:+.2f}" if v == v and b == b else "-"
 
-    base = ms([r["miou"] for r in rows.get("baseline", [])])[0]
+    base, base_sd = ms([r["miou"] for r in rows.get("baseline", [])])
     base_l = ms([r["lidarseg_miou"] for r in rows.get("baseline", [])])[0]
+    base_by_seed = {r["seed"]: r["miou"] for r in rows.get("baseline", []) if r["miou"] == r["miou"]}
+    n_base = len(base_by_seed)
+    bar = base + 2 * base_sd if n_base > 1 else math.nan
     out = {}
     head = "| Variant | What | Seeds | mIoU | Δ vs baseline | lidarseg mIoU |"
     if teacher is not None:
         head += " Δ lidarseg | teacher gap closed (mIoU / lidarseg) |"
-    lines = [f"Occ3D mIoU (%) on {split}, mean ± sample std over seeds (mask_camera); lidarseg mIoU likewise\n",
-             head, "|" + " --- |" * head.count(" |")]
+    head += " paired Δ mIoU (seeds) | mean > baseline + 2 std |"
+    caption = f"Occ3D mIoU (%) on {split}, mean ± sample std over seeds (mask_camera); lidarseg mIoU likewise"
+    if bar == bar:
+        caption += f"; baseline + 2 std = {bar:.2f} ({base:.2f} + 2 x {base_sd:.2f}, {n_base} seeds)"
+    lines = [caption + "\n", head, "|" + " --- |" * head.count(" |")]
     if teacher is not None:
         lines.append(f"| teacher | the frozen LiDAR + camera teacher every distiller learns from | 0 | {teacher['miou']:.2f} | "
                      f"{diff(teacher['miou'], base)} | {teacher['lidarseg_miou']:.2f} | "
-                     f"{diff(teacher['lidarseg_miou'], base_l)} | - |")
+                     f"{diff(teacher['lidarseg_miou'], base_l)} | - | - | - |")
 
     def closed(v, b, t):  # no gap to close where the teacher is not above the baseline
         return f"{100 * (v - b) / (t - b):.0f}%" if v == v and b == b and t - b > 1e-9 else "-"
@@ -458,6 +470,16 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
             gap = (f"{closed(m, base, teacher['miou'])} / {closed(lm, base_l, teacher['lidarseg_miou'])}"
                    if other else "-")
             line += f" {dl} | {gap} |"
+        paired = [r["miou"] - base_by_seed[r["seed"]] for r in sorted(rs, key=lambda r: r["seed"])
+                  if r["seed"] in base_by_seed and r["miou"] == r["miou"]] if other else []
+        pm, psd = ms(paired)
+        n_var = sum(r["miou"] == r["miou"] for r in rs)
+        clears = bool(m > bar) if other and bar == bar and m == m else None
+        verdict = "-" if clears is None else ("yes" if clears else "no") + (f" ({n_var} seed{'s' * (n_var > 1)})"
+                                                                             if n_var < n_base else "")
+        p_cell = "-" if not paired else (f"{pm:+.2f} ± {psd:.2f}" if psd == psd else f"{pm:+.2f}") + f" ({len(paired)})"
+        line += f" {p_cell} | {verdict} |"
+        out[name].update(paired_delta=paired, paired_delta_mean=pm, paired_delta_std=psd, clears_2std=clears)
         lines.append(line)
     return "\n".join(lines) + "\n", out
 
@@ -498,12 +520,12 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     tcfg = shared_teacher_config(base, steps, pretrained, out)
     distilling = any(distils(n, variants) for n in names)
-    status = teacher_status(teacher, tcfg, steps) if distilling and not args.teacher else None
+    status = teacher_status(teacher, tcfg, steps) if distilling and not args.teacher and not args.cached_only else None
     if status == "stale":
         aside = set_teacher_aside(teacher)
         print(f"the shared teacher in {teacher.parent} was trained for another config than this sitting's "
               f"(e.g. another preset); kept in {aside}, training a new one", flush=True)
-    if distilling and (status != "done" if status else not _done(teacher, 1)):
+    if distilling and not args.cached_only and (status != "done" if status else not _done(teacher, 1)):
         if pretrained:
             ensure_pretrain(base, {"pretrain": True}, world, out, progress=not args.quiet)
         resume = status == "partial"  # an interrupted teacher of this config goes on

@@ -31,6 +31,12 @@ def run(args: argparse.Namespace) -> int:
     names = ablate.variant_names(args.variants, variants, groups)
     seeds = args.seeds.split(",")
     base = load_config(args.config)
+    if args.cached_only:  # tabulate what is cached: nothing generated or trained
+        if not (world / "index.json").exists():
+            raise SystemExit(f"radocc study --cached-only: {world / 'index.json'}: no world to tabulate (nothing written)")
+        print(f"radocc study: the cached runs of {len(names)} variant(s) x {len(seeds)} seed(s) in {out}, "
+              "nothing trained", flush=True)
+        return ablate.run(_ablate_args(args, world, cached_only=True))
     todo = stages_to_run(base, names, variants, seeds, out, world, args.steps, args.teacher)
     est = sum(STAGE_MINUTES[k] * n for k, n in todo)
     speed = measured_speed(out, variants, base.train.max_steps)
@@ -51,13 +57,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"  world in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
     if not (world / "index.json").exists():
         build_index(world, VERSION, out=world / "index.json", progress=False)
-    ns = argparse.Namespace(variants=args.variants, seeds=args.seeds, world=str(world), eval_index=None, split="val",
-                            teacher=args.teacher, out=str(out), config=args.config, steps=args.steps, threads=args.threads,
-                            table=args.table, variants_file=args.variants_file, quiet=args.quiet, cached_only=False,
-                            pretrain=True)
-    rc = ablate.run(ns)
+    rc = ablate.run(_ablate_args(args, world, cached_only=False))
     print(f"radocc study: {(time.perf_counter() - t0) / 60:.1f} min in all this sitting")
     return rc
+
+
+def _ablate_args(args: argparse.Namespace, world: Path, cached_only: bool) -> argparse.Namespace:
+    """`radocc ablate`'s arguments for a study sitting: the held-out val split of the world, every
+    student pretrained."""
+    return argparse.Namespace(variants=args.variants, seeds=args.seeds, world=str(world), eval_index=None, split="val",
+                              teacher=args.teacher, out=args.out, config=args.config, steps=args.steps,
+                              threads=args.threads, table=args.table, variants_file=args.variants_file,
+                              quiet=args.quiet, cached_only=cached_only, pretrain=True)
 
 
 def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out: Path, world: Path,
@@ -158,4 +169,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--table", default="study", help="table file stem in OUT")
     p.add_argument("--variants-file", default=str(default_file))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--cached-only", action="store_true",
+                   help="train nothing: evaluate and tabulate the runs cached in OUT (the world must exist)")
     p.set_defaults(func=run)
