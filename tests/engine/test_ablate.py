@@ -311,6 +311,16 @@ def test_study_pretrains_once_for_the_teacher_and_every_student(world, tmp_path,
     fourth = capsys.readouterr().out
     assert "nothing trained" in fourth.splitlines()[0] and "training" not in fourth
     assert not (out / "runs" / "rsc-s1").exists() and (out / "study.md").read_text() == table
+    # a new teacher makes the distilled run stale: --cached-only leaves it out of the table, retrains nothing
+    import os
+
+    t = out / "teacher" / "last.ckpt"
+    os.utime(t, ns=(t.stat().st_atime_ns, t.stat().st_mtime_ns + 10**9))
+    assert main(argv + ["--cached-only"]) == 0
+    fifth = capsys.readouterr().out
+    assert "rsc seed 0: no cached run of this sitting's config and teacher; left out (--cached-only)" in fifth
+    assert "training" not in fifth and "baseline seed 0: cached" in fifth
+    assert list(json.loads((out / "study.json").read_text())["variants"]) == ["baseline"]
 
 
 def test_study_cached_only_without_a_world_is_refused(tmp_path):

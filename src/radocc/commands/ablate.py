@@ -299,10 +299,12 @@ def teacher_stamp(teacher: Path) -> str:
 
 
 def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Path, out: Path, teacher: Path,
-               prefix: str = "", progress: bool = True, variants: dict | None = None) -> dict:
+               prefix: str = "", progress: bool = True, variants: dict | None = None,
+               cached_only: bool = False) -> dict | None:
     """Train ``OUT/runs/<name>-s<seed>`` unless a finished run with the same resolved config is
     cached; returns its ``run.json`` (config, seed, training seconds, evaluations). A variant with
-    ``init = "<other>"`` starts from the other variant's run of the same seed (trained first if absent)."""
+    ``init = "<other>"`` starts from the other variant's run of the same seed (trained first if absent).
+    ``cached_only``: train nothing (no run, no pretraining); None where the run would have to be."""
     from radocc.engine.run import train
 
     run_dir = out / "runs" / f"{name}-s{seed}"
@@ -310,10 +312,16 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
     if "init" in variant:
         if variants is None or variant["init"] not in variants:
             raise ValueError(f"variant {name!r}: init {variant.get('init')!r} is not a known variant")
-        ensure_run(base, variant["init"], variants[variant["init"]], seed, steps, world, out, teacher, prefix, progress)
+        if ensure_run(base, variant["init"], variants[variant["init"]], seed, steps, world, out, teacher, prefix,
+                      progress, cached_only=cached_only) is None:
+            return None
         variant = with_init(variant, seed, out)
         init_stamp = "|init " + teacher_stamp(Path(variant["train"]["init_from"]))
     if variant.get("pretrain"):
+        pcfg, pre = pretrain_ckpt(base, variant, out)
+        if cached_only and not _done(pre, pcfg.pretrain.steps):
+            print(f"{prefix}{name} seed {seed}: its pretraining is not cached; left out (--cached-only)", flush=True)
+            return None
         pre = ensure_pretrain(base, variant, world, out, prefix, progress)
         variant = with_pretrain(variant, base, out)
         init_stamp += "|pretrain " + teacher_stamp(pre)
@@ -343,8 +351,13 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
                 meta_path.write_text(json.dumps(meta, indent=1))
             print(f"{prefix}{name} seed {seed}: cached", flush=True)
             return meta
-        print(f"  {name} seed {seed}: the teacher changed since the cached run; retraining")
-    if meta.get("config") is not None:
+        if not cached_only:
+            print(f"  {name} seed {seed}: the teacher changed since the cached run; retraining")
+    if cached_only:
+        print(f"{prefix}{name} seed {seed}: no cached run of this sitting's config and teacher; left out (--cached-only)",
+              flush=True)
+        return None
+    if meta.get("config") is not None and not same_config(meta.get("config"), cfg):
         print(f"  {name} seed {seed}: config changed since the cached run; retraining")
     skips = cfg.train.epochs > 0 and cfg.train.skip_bad_samples
     length = f"up to {steps} steps, less the bad samples skipped" if skips else f"{steps} steps"
@@ -535,11 +548,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"  teacher trained in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
     torch.set_num_threads(args.threads)
     plan = [(n, s) for n in names for s in seeds]
+    left_out = set()  # --cached-only: runs whose cache is stale (another teacher or pretraining) stay out of the table
     for k, (name, seed) in enumerate(plan):
         if args.cached_only and not is_cached_run(base, name, variants[name], seed, steps, world, out):
             continue
         meta = ensure_run(base, name, variants[name], seed, steps, world, out, teacher, f"[{k + 1}/{len(plan)}] ",
-                          progress=not args.quiet, variants=variants)
+                          progress=not args.quiet, variants=variants, cached_only=args.cached_only)
+        if meta is None:
+            left_out.add((name, seed))
+            continue
         r = ensure_eval(meta, out / "runs" / f"{name}-s{seed}", eval_index, args.split)
         print(f"    mIoU {r['miou']:.2f}  lidarseg {r['lidarseg_miou']:.2f}", flush=True)
     # the table over every cached run of the chosen variants (seeds not asked for this time included),
@@ -550,7 +567,7 @@ def run(args: argparse.Namespace) -> int:
     for name in (["baseline"] if "baseline" in variants and "baseline" not in names else []) + names:
         for meta_path in sorted((out / "runs").glob(f"{name}-s*/run.json")):
             meta = json.loads(meta_path.read_text())
-            if meta.get("variant") != name or key not in meta.get("evals", {}):
+            if meta.get("variant") != name or key not in meta.get("evals", {}) or (name, meta.get("seed")) in left_out:
                 continue
             if not same_config(meta.get("config"), variant_config(base, resolve(variants[name], meta["seed"], out, base),
                                                                   meta["seed"], steps, world)):
