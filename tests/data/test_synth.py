@@ -168,6 +168,49 @@ def test_same_seed_gives_byte_identical_files(world, tmp_path):
     a, b = digest(out), digest(again)
     assert a.keys() == b.keys() and len(a) > 50
     assert a == b
+    assert json.loads((again / "synth_summary.json").read_text())["digest"] == summary["digest"]
+
+
+def test_the_world_digest_is_of_the_files_and_says_which_part_changed(world, tmp_path, capsys):
+    """The summary's digest is :func:`world_digest` of the files written; a changed image changes the ``samples``
+    part (and ``all``) alone; ``radocc synth --check`` says so and exits 1, and leaves the files as they were;
+    a later stage's files (``index.json``, segment maps) are not the world's."""
+    import shutil
+
+    from radocc.cli import main
+    from radocc.data.synth.generate import WORLD_PARTS, compare_digest, world_digest
+
+    out, summary, _ = world
+    assert set(summary["digest"]) == set(WORLD_PARTS) | {"all"} and "-" not in summary["digest"].values()
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    (copy / "index.json").write_text("{}")
+    (copy / "segments-slic").mkdir()
+    (copy / "segments-slic" / "x.npy").write_bytes(b"later stage")
+    assert world_digest(copy) == summary["digest"]
+    assert main(["synth", "--out", str(copy), "--check"]) == 0
+    assert "the files are the ones its synthesis wrote" in capsys.readouterr().out
+    image = sorted((copy / "samples" / "CAM_FRONT").iterdir())[0]
+    image.write_bytes(image.read_bytes()[:-1] + b"\x00")
+    changed = world_digest(copy)
+    assert {k for k in changed if changed[k] != summary["digest"][k]} == {"samples", "all"}
+    before = {q: q.read_bytes() for q in copy.rglob("*") if q.is_file()}
+    assert main(["synth", "--out", str(copy), "--check"]) == 1
+    assert "changed since its synthesis in samples" in capsys.readouterr().out
+    assert {q: q.read_bytes() for q in copy.rglob("*") if q.is_file()} == before
+    ref = {"mini": {k: v[:16] for k, v in summary["digest"].items()} | {"made": "here"}}
+    assert "the same files as the reference mini world (here)" in compare_digest(summary["digest"], "mini", ref)
+    line = compare_digest(changed, "mini", ref)
+    assert "differs from the reference mini world (here) in samples:" in line
+    assert "no reference digest" in compare_digest(changed, "study_wide", ref)
+
+
+def test_synth_check_refuses_a_folder_that_is_not_a_world(tmp_path):
+    from radocc.cli import main
+
+    with pytest.raises(SystemExit, match="no synth_summary.json"):
+        main(["synth", "--out", str(tmp_path), "--check"])
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_interrupted_generation_resumes_to_the_same_files(world, tmp_path, monkeypatch):

@@ -5,14 +5,56 @@ import argparse
 import json
 
 
+def check(args: argparse.Namespace) -> int:
+    """``--check``: the digest of the world already in ``--out`` against the one its synthesis recorded and against
+    the preset's reference; nothing written."""
+    from pathlib import Path
+
+    from radocc.data.synth.generate import compare_digest, world_digest
+
+    path = Path(args.out) / "synth_summary.json"
+    if not path.is_file():
+        raise SystemExit(f"radocc synth --check: no synth_summary.json in {args.out} (not a finished world; "
+                         f"`radocc synth --out {args.out}` makes one)")
+    summary = json.loads(path.read_text())
+    digest = world_digest(args.out)
+    recorded = summary.get("digest")
+    if recorded is None:
+        print(f"{args.out}: written before worlds recorded their digest; now {digest['all'][:16]}")
+    elif recorded == digest:
+        print(f"{args.out}: the files are the ones its synthesis wrote (digest {digest['all'][:16]})")
+    else:
+        changed = [k for k in digest if k != "all" and digest[k] != recorded.get(k)]
+        print(f"{args.out}: changed since its synthesis in {', '.join(changed)}")
+    default = summary.get("seed") == 0 and _is_default_size(summary)
+    print(compare_digest(digest, summary["preset"]) if default else
+          f"(seed {summary.get('seed')}, {summary.get('scenes')} scenes x {summary.get('frames')} frames: no reference)")
+    return 0 if recorded in (None, digest) else 1
+
+
+def _is_default_size(summary: dict) -> bool:
+    from radocc.data.synth import PRESETS
+
+    p = PRESETS.get(summary.get("preset"))
+    return p is not None and (summary.get("scenes"), summary.get("frames")) == (p.scenes, p.frames)
+
+
 def run(args: argparse.Namespace) -> int:
     from radocc.data.synth import synthesize
 
+    if args.check:
+        return check(args)
     summary = synthesize(args.out, scenes=args.scenes, frames=args.frames, seed=args.seed, preset=args.preset,
                          workers=args.workers)
     print(f"wrote {summary['scenes']} scenes x {summary['frames']} frames ({args.preset}) to {args.out}: "
           f"{summary['seconds_per_frame']:.2f} s per frame")
     print("split: " + json.dumps(summary["split"]))
+    if summary["seed"] == 0 and _is_default_size(summary):
+        from radocc.data.synth.generate import compare_digest
+
+        print(compare_digest(summary["digest"], args.preset))
+    else:
+        print(f"world digest {summary['digest']['all'][:16]}")
     if args.figure:
         from radocc.data.synth.generate import frame_figure
 
@@ -34,4 +76,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "occ3d: the Occ3D grid and nuScenes image size")
     p.add_argument("--workers", type=int, default=1, help="scenes made at once, a process each (one core each)")
     p.add_argument("--figure", default=None, help="also write a PNG of the first frame here")
+    p.add_argument("--check", action="store_true",
+                   help="generate nothing: compare the digest of the world in --out with the one its synthesis "
+                        "recorded (exit 1 where a file changed) and with the preset's reference world")
     p.set_defaults(func=run)

@@ -402,6 +402,58 @@ def _synth_scene(out: Path, cfg: Preset, seed: int, si: int, frames: int, part_k
     tmp.replace(part)
 
 
+WORLD_PARTS = (VERSION, "samples", "lidarseg", "gts", "instances", "depth", "maps", "splits.json")
+"""What :func:`synthesize` writes, each digested on its own by :func:`world_digest` (``synth_summary.json``, which
+holds the frame times, and what later stages add, ``index.json`` or segment maps, are not the world's)."""
+
+
+def world_digest(root: str | Path) -> dict[str, str]:
+    """SHA-256 of a synthetic world's files: one hex digest per entry of :data:`WORLD_PARTS` (over each file's
+    path relative to ``root`` and its bytes, in sorted path order; ``"-"`` where the part is absent) and ``"all"``
+    over those. Two worlds with the same ``"all"`` hold the same bytes; the parts say where two differ (images
+    alone, say, or the labels too)."""
+    root = Path(root)
+    parts: dict[str, str] = {}
+    for name in WORLD_PARTS:
+        path = root / name
+        files = [path] if path.is_file() else sorted(q for q in path.rglob("*") if q.is_file()) if path.is_dir() else []
+        if not files:
+            parts[name] = "-"
+            continue
+        h = hashlib.sha256()
+        for f in files:
+            h.update(f.relative_to(root).as_posix().encode() + b"\0")
+            h.update(hashlib.sha256(f.read_bytes()).digest())
+        parts[name] = h.hexdigest()
+    parts["all"] = hashlib.sha256("".join(f"{k}={v};" for k, v in parts.items()).encode()).hexdigest()
+    return parts
+
+
+# The world_digest of each preset's default world (its scene and frame counts, seed 0) as `radocc synth` wrote it
+# on the machine and date given (16 hex digits a part). The synthesis is deterministic on one machine (tested);
+# whether it is across CPUs is what a comparison with these shows.
+REFERENCE_DIGESTS: dict[str, dict[str, str]] = {
+    "study": {"v1.0-synth": "1ca354fe0c74f796", "samples": "0f62786c7063503f", "lidarseg": "106ebdfbc289f7d4",
+              "gts": "9cd68dd0f56b63d0", "instances": "ee406c94a5f5344f", "depth": "298a1fc1236c3680",
+              "maps": "013c1635fe9f1305", "splits.json": "235e3198c42bbbf6", "all": "f6d7e69d629c151e",
+              "made": "2026-12-24, a 2-core AMD EPYC (family 23), radocc 64ed3e5"},
+}
+
+
+def compare_digest(digest: dict[str, str], preset: str, reference: dict[str, dict[str, str]] | None = None) -> str:
+    """One line saying whether ``digest`` (of :func:`world_digest`) is the ``preset``'s reference world's
+    (:data:`REFERENCE_DIGESTS`) and, where not, in which parts it differs."""
+    ref = (REFERENCE_DIGESTS if reference is None else reference).get(preset)
+    short = digest["all"][:16]
+    if ref is None:
+        return f"world digest {short} (no reference digest recorded for the {preset} preset)"
+    if digest["all"][:16] == ref["all"]:
+        return f"world digest {short}: the same files as the reference {preset} world ({ref['made']})"
+    differ = [k for k in WORLD_PARTS if digest.get(k, "-")[:16] != ref.get(k)]
+    return (f"world digest {short} differs from the reference {preset} world ({ref['made']}) in "
+            f"{', '.join(differ)}: numbers recorded on that world may not be reproduced to the digit")
+
+
 def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = None, seed: int = 0, preset: str = "mini",
                val_fraction: float = 0.25, progress: bool = True, image: tuple[int, int] | None = None,
                lidar_azimuths: int | None = None, workers: int = 1) -> dict:
@@ -414,7 +466,7 @@ def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = 
     Resumable: each finished scene leaves its tables in ``out/.synth-parts/``; a rerun with the same
     arguments skips those scenes (a scene is fully rewritten if it was interrupted). The tables are
     written once every scene is done. Returns a summary: per-frame seconds, class frequencies of the
-    Occ3D labels, the split.
+    Occ3D labels, the split, the files' :func:`world_digest`.
     """
     from tqdm import tqdm
 
@@ -492,7 +544,8 @@ def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = 
     (out / "splits.json").write_text(json.dumps(split, indent=1))
     freq = class_counts / class_counts.sum()
     summary = {"preset": preset, "scenes": scenes, "frames": frames, "seed": seed, "split": split,
-               "seconds_per_frame": float(np.mean(frame_seconds)), "class_frequency": dict(zip(OCC3D_CLASSES, freq.tolist()))}
+               "seconds_per_frame": float(np.mean(frame_seconds)), "class_frequency": dict(zip(OCC3D_CLASSES, freq.tolist())),
+               "digest": world_digest(out)}
     (out / "synth_summary.json").write_text(json.dumps(summary, indent=1))
     import shutil
 
