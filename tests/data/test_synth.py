@@ -205,6 +205,17 @@ def test_the_world_digest_is_of_the_files_and_says_which_part_changed(world, tmp
     assert "no reference digest" in compare_digest(changed, "study_wide", ref)
 
 
+def test_reference_digests_name_every_part_of_a_preset_world():
+    import re
+
+    from radocc.data.synth.generate import REFERENCE_DIGESTS, WORLD_PARTS
+
+    assert {"mini", "study"} <= set(REFERENCE_DIGESTS) <= set(PRESETS)
+    for ref in REFERENCE_DIGESTS.values():
+        assert set(ref) == set(WORLD_PARTS) | {"all", "made"}
+        assert all(re.fullmatch("[0-9a-f]{16}", ref[k]) for k in set(WORLD_PARTS) | {"all"})
+
+
 def test_synth_check_refuses_a_folder_that_is_not_a_world(tmp_path):
     from radocc.cli import main
 

@@ -35,8 +35,12 @@ def run(args: argparse.Namespace) -> int:
     if not (world / VERSION / "scene.json").exists():
         t0 = time.perf_counter()
         print(f"[1/5] generating the synthetic world ({scenes} scenes x {frames} frames) in {world}", flush=True)
-        synthesize(world, scenes=scenes, frames=frames, seed=args.seed)
+        summary = synthesize(world, scenes=scenes, frames=frames, seed=args.seed)
         stages.append(("synthetic world", time.perf_counter() - t0))
+        if args.seed == 0 and not args.quick:
+            from radocc.data.synth.generate import compare_digest
+
+            print(f"  {compare_digest(summary['digest'], 'mini')}", flush=True)
     index = world / "index.json"
     if not index.exists():
         build_index(world, VERSION, out=index, progress=False)

@@ -433,6 +433,10 @@ def world_digest(root: str | Path) -> dict[str, str]:
 # on the machine and date given (16 hex digits a part). The synthesis is deterministic on one machine (tested);
 # whether it is across CPUs is what a comparison with these shows.
 REFERENCE_DIGESTS: dict[str, dict[str, str]] = {
+    "mini": {"v1.0-synth": "3fda3faa3d35d3d1", "samples": "38ccbc0f256b20b6", "lidarseg": "6db013c6c83a1337",
+             "gts": "a10d429d37819fed", "instances": "cac622743af4c616", "depth": "f3c6841a1f2380e7",
+             "maps": "f5972bce7ce8e1ae", "splits.json": "623b347ce5baddbb", "all": "f49334be9ce21219",
+             "made": "2026-12-24, a 2-core AMD EPYC (family 23), radocc 260d0bd"},
     "study": {"v1.0-synth": "1ca354fe0c74f796", "samples": "0f62786c7063503f", "lidarseg": "106ebdfbc289f7d4",
               "gts": "9cd68dd0f56b63d0", "instances": "ee406c94a5f5344f", "depth": "298a1fc1236c3680",
               "maps": "013c1635fe9f1305", "splits.json": "235e3198c42bbbf6", "all": "f6d7e69d629c151e",
