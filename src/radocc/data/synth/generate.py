@@ -441,6 +441,10 @@ REFERENCE_DIGESTS: dict[str, dict[str, str]] = {
               "gts": "9cd68dd0f56b63d0", "instances": "ee406c94a5f5344f", "depth": "298a1fc1236c3680",
               "maps": "013c1635fe9f1305", "splits.json": "235e3198c42bbbf6", "all": "f6d7e69d629c151e",
               "made": "2026-12-24, a 2-core AMD EPYC (family 23), radocc 64ed3e5"},
+    "study_hr": {"v1.0-synth": "59571cb7c5c0f9d9", "samples": "20452114686758eb", "lidarseg": "106ebdfbc289f7d4",
+                 "gts": "32b5d4d02309dcd9", "instances": "d94778b1cff88f07", "depth": "8e0f4c6e7008af0b",
+                 "maps": "013c1635fe9f1305", "splits.json": "235e3198c42bbbf6", "all": "1f79a7b836479294",
+                 "made": "2026-12-24, a 2-core AMD EPYC (family 26), radocc 40cce57"},
 }
 
 
