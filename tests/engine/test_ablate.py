@@ -404,6 +404,9 @@ def test_study_estimate_counts_each_pretraining_and_a_variants_own_length(tmp_pa
     preset_ckpt.write_bytes(b"")  # the preset's pretraining cached
     assert stages_to_run(base, ["baseline"], variants, ["0"], out, world) == [("world", 1), ("baseline", 1.0)]
     per = base.train.max_steps
+    # `radocc study --steps`: a run of twice the preset's steps counts twice; a variant's own max_steps stay its own
+    assert stages_to_run(base, ["baseline", "baseline_img96"], variants, ["0"], out, world, 2 * per) == [
+        ("world", 1), ("baseline", 2.0), ("baseline", 800 / per)]
     # baseline_ptdepth: its own [pretrain] table; baseline_img96: the preset's pretraining (cached), 800 steps;
     # baseline_steps1600: the former preset's 64 x 176 images, so a pretraining of its own, 1600 steps
     assert stages_to_run(base, ["baseline_ptdepth", "baseline_img96", "baseline_steps1600"], variants, ["0"], out, world) == [

@@ -82,8 +82,8 @@ def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out:
     ``pretrain`` table giving its own) and the teacher (the preset's) use; the teacher when a variant
     distils, no ``teacher`` checkpoint is given and OUT/teacher holds none trained for this preset at
     ``steps`` (default the preset's); each
-    run not cached with its resolved config, a variant with its own ``max_steps`` in proportion to the
-    preset's."""
+    run not cached with its resolved config, in proportion to the preset's steps: ``steps`` for a run, or
+    the variant's own ``max_steps`` where it sets them."""
     from radocc.commands import ablate
     from radocc.data.synth import VERSION
 
@@ -102,7 +102,7 @@ def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out:
     if needs_teacher:
         todo.append(("teacher", 1))
     per = base.train.max_steps
-    todo += [(_stage_kind(variants[n]), ablate.variant_steps(variants[n], per) / per) for n, _ in runs]
+    todo += [(_stage_kind(variants[n]), ablate.variant_steps(variants[n], t_steps) / per) for n, _ in runs]
     return todo
 
 
