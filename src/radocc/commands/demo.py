@@ -37,10 +37,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"[1/5] generating the synthetic world ({scenes} scenes x {frames} frames) in {world}", flush=True)
         summary = synthesize(world, scenes=scenes, frames=frames, seed=args.seed)
         stages.append(("synthetic world", time.perf_counter() - t0))
-        if args.seed == 0 and not args.quick:
-            from radocc.data.synth.generate import compare_digest
+        from radocc.data.synth.generate import reference_line
 
-            print(f"  {compare_digest(summary['digest'], 'mini')}", flush=True)
+        if line := reference_line(summary):  # the mini preset's own world at seed 0 (not --quick's)
+            print(f"  {line}", flush=True)
     index = world / "index.json"
     if not index.exists():
         build_index(world, VERSION, out=index, progress=False)

@@ -55,10 +55,10 @@ def run(args: argparse.Namespace) -> int:
               f"{p.image[0]} x {p.image[1]} cameras) in {world}", flush=True)
         summary = synthesize(world, preset=preset, seed=args.seed, progress=not args.quiet, workers=args.workers)
         print(f"  world in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
-        if args.seed == 0:
-            from radocc.data.synth.generate import compare_digest
+        from radocc.data.synth.generate import reference_line
 
-            print(f"  {compare_digest(summary['digest'], preset)}", flush=True)
+        if line := reference_line(summary):
+            print(f"  {line}", flush=True)
     if not (world / "index.json").exists():
         build_index(world, VERSION, out=world / "index.json", progress=False)
     rc = ablate.run(_ablate_args(args, world, cached_only=False))

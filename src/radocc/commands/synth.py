@@ -10,7 +10,7 @@ def check(args: argparse.Namespace) -> int:
     the preset's reference; nothing written."""
     from pathlib import Path
 
-    from radocc.data.synth.generate import compare_digest, world_digest
+    from radocc.data.synth.generate import reference_line, world_digest
 
     path = Path(args.out) / "synth_summary.json"
     if not path.is_file():
@@ -26,17 +26,9 @@ def check(args: argparse.Namespace) -> int:
     else:
         changed = [k for k in digest if k != "all" and digest[k] != recorded.get(k)]
         print(f"{args.out}: changed since its synthesis in {', '.join(changed)}")
-    default = summary.get("seed") == 0 and _is_default_size(summary)
-    print(compare_digest(digest, summary["preset"]) if default else
+    print(reference_line(summary, digest) or
           f"(seed {summary.get('seed')}, {summary.get('scenes')} scenes x {summary.get('frames')} frames: no reference)")
     return 0 if recorded in (None, digest) else 1
-
-
-def _is_default_size(summary: dict) -> bool:
-    from radocc.data.synth import PRESETS
-
-    p = PRESETS.get(summary.get("preset"))
-    return p is not None and (summary.get("scenes"), summary.get("frames")) == (p.scenes, p.frames)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,12 +41,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {summary['scenes']} scenes x {summary['frames']} frames ({args.preset}) to {args.out}: "
           f"{summary['seconds_per_frame']:.2f} s per frame")
     print("split: " + json.dumps(summary["split"]))
-    if summary["seed"] == 0 and _is_default_size(summary):
-        from radocc.data.synth.generate import compare_digest
+    from radocc.data.synth.generate import reference_line
 
-        print(compare_digest(summary["digest"], args.preset))
-    else:
-        print(f"world digest {summary['digest']['all'][:16]}")
+    print(reference_line(summary) or f"world digest {summary['digest']['all'][:16]}")
     if args.figure:
         from radocc.data.synth.generate import frame_figure
 

@@ -455,11 +455,21 @@ def compare_digest(digest: dict[str, str], preset: str, reference: dict[str, dic
     short = digest["all"][:16]
     if ref is None:
         return f"world digest {short} (no reference digest recorded for the {preset} preset)"
-    if digest["all"][:16] == ref["all"]:
+    if short == ref["all"]:
         return f"world digest {short}: the same files as the reference {preset} world ({ref['made']})"
     differ = [k for k in WORLD_PARTS if digest.get(k, "-")[:16] != ref.get(k)]
     return (f"world digest {short} differs from the reference {preset} world ({ref['made']}) in "
             f"{', '.join(differ)}: numbers recorded on that world may not be reproduced to the digit")
+
+
+def reference_line(summary: dict, digest: dict[str, str] | None = None) -> str | None:
+    """:func:`compare_digest` of ``digest`` (default the one ``summary``, a ``synth_summary.json``, recorded)
+    with its preset's reference, where the world is one a reference can be of: seed 0 at the preset's own
+    scene and frame counts; else None."""
+    p = PRESETS.get(summary.get("preset"))
+    if p is None or summary.get("seed") != 0 or (summary.get("scenes"), summary.get("frames")) != (p.scenes, p.frames):
+        return None
+    return compare_digest(summary["digest"] if digest is None else digest, summary["preset"])
 
 
 def synthesize(out: str | Path, scenes: int | None = None, frames: int | None = None, seed: int = 0, preset: str = "mini",
