@@ -14,8 +14,8 @@ Parts, each the median over ``--steps`` steps after two warm-up steps (then the 
   checkpoint  one checkpoint as ``radocc train`` writes it (weights + optimizer state, fsync), divided by
               ``[train] checkpoint_every``
 The Lightning row: ``radocc train``'s own loop (``radocc.engine.run.train``) for ``--steps`` + 2 steps,
-timed from the first step's start to the last step's end less the first two steps; its checkpoints
-included. The ratio printed is (Lightning step) / (sum of the parts), and (sum of the parts) / (profile
+timed from the end of its second step to the end of its last, divided by the steps between; its
+checkpoints included. The ratio printed is (Lightning step) / (sum of the parts), and (sum of the parts) / (profile
 step): what a run spends outside the parts, and outside the model.
 """
 from __future__ import annotations
@@ -37,6 +37,19 @@ from _common import report  # noqa: E402
 
 def _median(ts: list[float]) -> float:
     return statistics.median(ts) if ts else 0.0
+
+
+def _check_same_loss(module, batch: dict, out: dict, loss: torch.Tensor) -> None:
+    """Refuse a preset whose step the split above does not reproduce (class weights, the sparse track, the TPV
+    student, rendering losses): its sum must equal ``OccupancyModule._training_losses`` on the same outputs."""
+    import warnings
+
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # self.log() outside a Trainer warns and does nothing
+        ref = module._training_losses(batch, out, None)
+    if not torch.allclose(loss.detach(), ref, rtol=1e-5, atol=1e-6):
+        raise SystemExit(f"benchmarks/train_step.py: the timed parts sum to a loss of {float(loss):.6f}, the training "
+                         f"step's is {float(ref):.6f}: this preset's step has terms the benchmark does not split")
 
 
 def parts(cfg, index: str, steps: int) -> dict[str, float]:
@@ -75,6 +88,8 @@ def parts(cfg, index: str, steps: int) -> dict[str, float]:
             bins = depth_targets(batch, cfg.student, tuple(out["depth"].shape[-2:]))
             loss = loss + t.lambda_depth * depth_loss(out["depth"], bins)
         tick["loss_depth"] = time.perf_counter() - t0
+        if step == 0:  # a warm-up step: the loss split by hand above must be the training step's own
+            _check_same_loss(module, batch, out, loss)
         t0 = time.perf_counter()
         loss.backward()
         tick["backward"] = time.perf_counter() - t0
@@ -101,17 +116,15 @@ def parts(cfg, index: str, steps: int) -> dict[str, float]:
 
 
 def lightning_step(cfg, index: str, steps: int) -> float:
-    """Seconds a step in ``radocc train``'s loop, steps 3.. (the first two are start-up)."""
+    """Seconds a step in ``radocc train``'s loop over steps 3.. (the first two are start-up): from the end of
+    step 2 to the end of the last."""
     import lightning as L
 
     from radocc.engine.run import train
 
     class Clock(L.Callback):
         def __init__(self):
-            self.starts, self.ends = [], []
-
-        def on_train_batch_start(self, *a):
-            self.starts.append(time.perf_counter())
+            self.ends = []
 
         def on_train_batch_end(self, *a):
             self.ends.append(time.perf_counter())
