@@ -161,7 +161,7 @@ def main(argv=None):
         res = parts(cfg, args.index, args.steps)
         res["sum"] = sum(res[k] for k in keys)
         res["lightning"] = lightning_step(cfg, args.index, args.steps)
-        res["profile"] = profile(args.config, repeats=3, threads=args.threads)[0]["train_s"]
+        res["profile"] = profile(args.config, repeats=3, threads=args.threads, models=("student",))[0]["train_s"]
         rounds.append(res)
         print(f"round {r + 1}: parts {res['sum']:.3f} s, Lightning {res['lightning']:.3f} s, profile {res['profile']:.3f} s",
               flush=True)

@@ -54,3 +54,18 @@ def test_profile_times_each_preset_at_each_precision(tmp_path, capsys, monkeypat
     assert list(rows) == [f"{a}@32", f"{a}@bf16-mixed"] and all(len(r) == 3 for r in rows.values())
     assert f"student training step, measured in this run: {a}@32 0.500 s (1.00x {a}@32); {a}@bf16-mixed 0.200 s (0.40x {a}@32)" in out
     assert f"| Model ({a}@bf16-mixed) |" in out and "| student + distillation | 0.60 | 0.20 | 1.00M |" in out
+
+
+def test_profile_times_only_the_models_asked(tmp_path):
+    # benchmarks/train_step.py asks for the student row alone: no teacher is built or timed
+    import pytest
+
+    from radocc.commands.profile import profile
+
+    a = _small(tmp_path, "study")
+    rows = profile(a, repeats=1, num_rays=256, models=("student",))
+    assert [r["model"] for r in rows] == ["student (baseline)"] and rows[0]["train_s"] > 0 and rows[0]["infer_s"] > 0
+    rows = profile(a, repeats=1, num_rays=256, models=("distill", "teacher"))
+    assert [r["model"] for r in rows] == ["student + distillation", "teacher"] and rows[0]["infer_s"] > 0
+    with pytest.raises(ValueError, match="models must be a non-empty subset"):
+        profile(a, models=("students",))

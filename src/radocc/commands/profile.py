@@ -28,11 +28,20 @@ def _inputs(config: str, threads: int | None):
     return cfg, inp
 
 
+MODELS = ("student", "teacher", "distill")
+
+
 def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | None = None,
-            precision: str | None = None) -> list[dict]:
+            precision: str | None = None, models: tuple[str, ...] = MODELS) -> list[dict]:
     """Seconds per sample of each model's training and inference at ``precision`` (``"32"`` or
     ``"bf16-mixed"``; default: the preset's ``[train] precision``), as training runs them: forward passes
-    under the precision's autocast, losses and the distillation's rendering in float32."""
+    under the precision's autocast, losses and the distillation's rendering in float32.
+
+    ``models``: which rows to time, in this order, a subset of ``("student", "teacher", "distill")`` (the
+    baseline student, the teacher, the student + distillation step); the teacher is built only for the last two."""
+    unknown = [m for m in models if m not in MODELS]
+    if unknown or not models:
+        raise ValueError(f"models must be a non-empty subset of {MODELS}, got {tuple(models)}")
     import torch
     import torch.nn.functional as F
 
@@ -53,7 +62,8 @@ def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | 
            + torch.tensor([grid.lower[0], grid.lower[1], -1.0, 0.0, 0.0])]
     target = torch.randint(0, 18, (1, *grid.shape))
     seg = torch.zeros(1, 6, h, w, dtype=torch.long)
-    student, teacher = build_student(cfg), FusionTeacher(cfg)
+    student = build_student(cfg)
+    teacher = FusionTeacher(cfg) if {"teacher", "distill"} & set(models) else None
     distill = RenderedDistillation(grid, num_rays=num_rays)
 
     def timed(fn):
@@ -99,12 +109,22 @@ def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | 
         loss.backward()
 
     params = lambda m: sum(p.numel() for p in m.parameters()) / 1e6  # noqa: E731
-    rows = [
-        {"model": "student (baseline)", "train_s": timed(train_student), "infer_s": timed(infer_student), "params_m": params(student)},
-        {"model": "teacher", "train_s": timed(train_teacher), "infer_s": timed(infer_teacher), "params_m": params(teacher)},
-        {"model": "student + distillation", "train_s": timed(train_distill), "infer_s": None, "params_m": params(student)},
-    ]
-    rows[2]["infer_s"] = rows[0]["infer_s"]  # distillation changes nothing at inference
+    rows, infer = [], {}
+    for m in models:
+        if m == "student":
+            train_s = timed(train_student)
+            infer["student"] = timed(infer_student)
+            rows.append({"model": "student (baseline)", "train_s": train_s, "infer_s": infer["student"],
+                         "params_m": params(student)})
+        elif m == "teacher":
+            rows.append({"model": "teacher", "train_s": timed(train_teacher), "infer_s": timed(infer_teacher),
+                         "params_m": params(teacher)})
+        else:  # distillation changes nothing at inference: the student's inference time
+            train_s = timed(train_distill)
+            if "student" not in infer:
+                infer["student"] = timed(infer_student)
+            rows.append({"model": "student + distillation", "train_s": train_s, "infer_s": infer["student"],
+                         "params_m": params(student)})
     return rows
 
 
