@@ -58,6 +58,9 @@ def test_summary_is_mean_and_sample_std():
     # a teacher below the baseline (the sparse track's dense Occ3D mIoU) leaves no gap to close
     table, _ = summarize(rows, {"baseline": {}, "rdc": {}}, "val", {"miou": 9.0, "lidarseg_miou": 8.0})
     assert "| rdc |  | 0 | 13.00 | +2.00 | 6.00 | +0.00 | - / 0% |" in table
+    # nor one under a point above it (a share of a 0.02 gap printed 21726% in the study_hr table)
+    table, _ = summarize(rows, {"baseline": {}, "rdc": {}}, "val", {"miou": 11.9, "lidarseg_miou": 6.5})
+    assert "| rdc |  | 0 | 13.00 | +2.00 | 6.00 | +0.00 | - / - |" in table
 
 
 def test_summary_pairs_seeds_and_says_whether_a_mean_clears_the_baselines_two_std_bar():

@@ -466,8 +466,9 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
                      f"{diff(teacher['miou'], base)} | {teacher['lidarseg_miou']:.2f} | "
                      f"{diff(teacher['lidarseg_miou'], base_l)} | - | - | - |")
 
-    def closed(v, b, t):  # no gap to close where the teacher is not above the baseline
-        return f"{100 * (v - b) / (t - b):.0f}%" if v == v and b == b and t - b > 1e-9 else "-"
+    def closed(v, b, t):  # no gap to close where the teacher is not a point above the baseline: a share of a smaller
+        # gap is noise (the study_hr teacher's lidarseg 0.02 above the baseline printed 21726%)
+        return f"{100 * (v - b) / (t - b):.0f}%" if v == v and b == b and t - b >= 1.0 else "-"
 
     for name, rs in rows.items():
         m, sd = ms([r["miou"] for r in rs])
