@@ -109,22 +109,18 @@ def profile(config: str, repeats: int = 3, num_rays: int = 4096, threads: int | 
         loss.backward()
 
     params = lambda m: sum(p.numel() for p in m.parameters()) / 1e6  # noqa: E731
-    rows, infer = [], {}
+    # each row: its label, its training step, its inference pass (distillation changes nothing at inference: the
+    # student's, timed once where both rows are asked) and the module whose parameters it counts
+    specs = {"student": ("student (baseline)", train_student, infer_student, student),
+             "teacher": ("teacher", train_teacher, infer_teacher, teacher),
+             "distill": ("student + distillation", train_distill, infer_student, student)}
+    rows, infer_s = [], {}
     for m in models:
-        if m == "student":
-            train_s = timed(train_student)
-            infer["student"] = timed(infer_student)
-            rows.append({"model": "student (baseline)", "train_s": train_s, "infer_s": infer["student"],
-                         "params_m": params(student)})
-        elif m == "teacher":
-            rows.append({"model": "teacher", "train_s": timed(train_teacher), "infer_s": timed(infer_teacher),
-                         "params_m": params(teacher)})
-        else:  # distillation changes nothing at inference: the student's inference time
-            train_s = timed(train_distill)
-            if "student" not in infer:
-                infer["student"] = timed(infer_student)
-            rows.append({"model": "student + distillation", "train_s": train_s, "infer_s": infer["student"],
-                         "params_m": params(student)})
+        label, train, infer, module = specs[m]
+        train_s = timed(train)
+        if infer not in infer_s:
+            infer_s[infer] = timed(infer)
+        rows.append({"model": label, "train_s": train_s, "infer_s": infer_s[infer], "params_m": params(module)})
     return rows
 
 
