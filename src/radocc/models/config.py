@@ -37,6 +37,11 @@ class StudentConfig:
     """Image backbone stages left untrained (ResNet, mmdet's ``frozen_stages``): -1 none; k >= 0 the stem
     and ``layer1`` .. ``layerk``, their batch norms in eval mode; their backward pass is skipped, so a
     step is cheaper. Either student kind, LSS or TPV (a teacher's camera branch trains everything)."""
+    channels_last: bool = False
+    """The image backbone and FPN neck run in the channels-last memory format (NHWC), their features handed
+    on contiguous (NCHW). The same function, summed in another order: oneDNN's NHWC convolutions are faster
+    on some CPUs (measured with ``python benchmarks/channels_last.py``; docs/results.md, thirty-second part).
+    Off by default, so runs cached without it stay comparable."""
     pretrained: str | None = None
     """A ``radocc pretrain`` checkpoint whose image backbone + FPN neck the student starts from (the
     embedded stand-in for ImageNet/nuImages pretraining); loaded when training starts, after

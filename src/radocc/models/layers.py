@@ -89,12 +89,16 @@ class ImageBackbone(nn.Module):
 
     ``frozen_stages`` (ResNet only, mmdet's meaning): -1 trains everything; k >= 0 freezes the stem
     (conv1 + bn1) and ``layer1`` .. ``layerk``: no gradient, batch norms kept in eval mode, so their
-    backward pass is never run."""
+    backward pass is never run. ``channels_last`` (ResNet only): its weights and its input in the NHWC
+    memory format, and so its features."""
 
     def __init__(self, name: str, weights: str | None = None, image_size: tuple[int, int] = (256, 704),
-                 c3: bool = False, frozen_stages: int = -1) -> None:
+                 c3: bool = False, frozen_stages: int = -1, channels_last: bool = False) -> None:
         super().__init__()
         self.with_c3 = c3
+        if channels_last and not name.startswith("resnet"):
+            raise ValueError(f"[student] channels_last is implemented for ResNet backbones, not {name!r}")
+        self.channels_last = channels_last
         if not -1 <= frozen_stages <= 4:
             raise ValueError(f"[student] frozen_stages must be in -1..4, got {frozen_stages}")
         if frozen_stages >= 0 and not name.startswith("resnet"):
@@ -116,6 +120,8 @@ class ImageBackbone(nn.Module):
             self.frozen = stages[: frozen_stages + 1]
             for m in self.frozen:
                 m.requires_grad_(False)
+            if channels_last:
+                self.to(memory_format=torch.channels_last)
         elif name.startswith("swin"):
             import timm
 
@@ -134,7 +140,7 @@ class ImageBackbone(nn.Module):
         """The backbone a ``[student]`` table describes (C3 with the stride-8 neck); ``frozen=False``
         trains every stage whatever ``frozen_stages`` says (a teacher's camera branch, pretraining)."""
         return cls(s.backbone, s.backbone_weights, tuple(s.image_size), c3=s.neck_stride == 8,
-                   frozen_stages=s.frozen_stages if frozen else -1)
+                   frozen_stages=s.frozen_stages if frozen else -1, channels_last=s.channels_last)
 
     def train(self, mode: bool = True) -> "ImageBackbone":
         super().train(mode)
@@ -145,6 +151,8 @@ class ImageBackbone(nn.Module):
     def forward(self, x: Tensor, with_c2: bool = False) -> tuple[Tensor, ...]:
         """The features, finest first; ``with_c2`` (ResNet only): ``layer1``'s stride-4 C2 before them."""
         if self.kind == "resnet":
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
             c2 = self.stem[:5](x)  # conv1, bn1, relu, maxpool, layer1
             c3 = self.stem[5](c2)
             c4 = self.c4(c3)
@@ -175,9 +183,10 @@ def _load_timm_features(net: nn.Module, name: str, weights: str, image_size: tup
 
 class FPNNeck(nn.Module):
     """BEVDet's CustomFPN: stride-32 upsampled onto stride-16, fused to ``out_channels``; given three
-    inputs (C3, C4, C5) the fused stride-16 map is upsampled once more onto C3 (stride 8)."""
+    inputs (C3, C4, C5) the fused stride-16 map is upsampled once more onto C3 (stride 8). ``channels_last``:
+    its weights in the NHWC memory format (for NHWC inputs); its output is NCHW-contiguous either way."""
 
-    def __init__(self, in_channels: list[int], out_channels: int) -> None:
+    def __init__(self, in_channels: list[int], out_channels: int, channels_last: bool = False) -> None:
         super().__init__()
         if len(in_channels) not in (2, 3):
             raise ValueError(f"FPNNeck takes (C4, C5) or (C3, C4, C5), got {len(in_channels)} inputs")
@@ -186,13 +195,15 @@ class FPNNeck(nn.Module):
         self.lat4 = nn.Conv2d(in_channels[-2], out_channels, 1)
         self.lat5 = nn.Conv2d(in_channels[-1], out_channels, 1)
         self.out = nn.Sequential(nn.Conv2d(out_channels, out_channels, 3, padding=1), nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))
+        if channels_last:
+            self.to(memory_format=torch.channels_last)
 
     def forward(self, *feats: Tensor) -> Tensor:
         c4, c5 = feats[-2:]
         x = self.lat4(c4) + F.interpolate(self.lat5(c5), size=c4.shape[-2:], mode="bilinear", align_corners=False)
         if len(feats) == 3:
             x = self.lat3(feats[0]) + F.interpolate(x, size=feats[0].shape[-2:], mode="bilinear", align_corners=False)
-        return self.out(x)
+        return self.out(x).contiguous()
 
 
 def conv3d_block(cin: int, cout: int) -> nn.Sequential:

@@ -47,7 +47,7 @@ class SegmentationNet(nn.Module):
         super().__init__()
         s, p = cfg.student, cfg.pretrain
         self.backbone = ImageBackbone.for_student(s, frozen=False)  # pretraining trains every stage
-        self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
+        self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels, s.channels_last)
         self.num_classes, self.depth = s.num_classes, depth
         self.head = nn.Sequential(nn.Conv2d(s.neck_channels, p.head_channels, 3, padding=1, bias=False),
                                   nn.BatchNorm2d(p.head_channels), nn.ReLU(inplace=True),

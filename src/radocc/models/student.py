@@ -260,7 +260,7 @@ class CameraStudent(nn.Module):
             raise ValueError(f"[student] neck_stride must be 8 or 16, got {s.neck_stride}")
         self.feature_stride = s.neck_stride
         self.backbone = ImageBackbone.for_student(s, frozen=frozen)
-        self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
+        self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels, s.channels_last)
         if s.depth_blocks < 0:
             raise ValueError(f"[student] depth_blocks must be >= 0, got {s.depth_blocks}")
         if s.stereo and s.history:
@@ -290,7 +290,7 @@ class CameraStudent(nn.Module):
         f = self.neck(*levels[1:]) if with_c2 else self.neck(*levels)
         f = upsample_for_lift(f, self.lift_upsample)
         f = f.view(b, n, *f.shape[1:])
-        return (f, levels[0].view(b, n, *levels[0].shape[1:])) if with_c2 else f
+        return (f, levels[0].contiguous().view(b, n, *levels[0].shape[1:])) if with_c2 else f
 
     def encode(self, images: Tensor, K, cam2ego, img_aug, bda, depth_bins: Tensor | None = None,
                prev_images: Tensor | None = None, cur_from_prev: Tensor | None = None) -> tuple[Tensor, Tensor]:

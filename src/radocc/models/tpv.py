@@ -71,7 +71,7 @@ class TPVStudent(nn.Module):
             raise ValueError(f"[tpv] points ({t.points}) must be a multiple of pillar_points ({t.pillar_points})")
         self.image_size = tuple(s.image_size)
         self.backbone = ImageBackbone.for_student(s)
-        self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels)
+        self.neck = FPNNeck(self.backbone.out_channels, s.neck_channels, s.channels_last)
         c = t.channels
         self.input_proj = nn.Conv2d(s.neck_channels, c, 1)
         self.plane_shapes = {"xy": (X // t.downsample, Y // t.downsample), "yz": (Y // t.downsample, Z),
