@@ -40,7 +40,7 @@ class StudentConfig:
     channels_last: bool = False
     """The image backbone and FPN neck run in the channels-last memory format (NHWC), their features handed
     on contiguous (NCHW). The same function, summed in another order: oneDNN's NHWC convolutions are faster
-    on some CPUs (measured with ``python benchmarks/channels_last.py``; docs/results.md, thirty-second part).
+    on some CPUs (measured with ``python benchmarks/student_step.py``; docs/results.md, thirty-second part).
     Off by default, so runs cached without it stay comparable."""
     pretrained: str | None = None
     """A ``radocc pretrain`` checkpoint whose image backbone + FPN neck the student starts from (the

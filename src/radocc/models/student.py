@@ -10,7 +10,7 @@ from radocc.models.config import ModelConfig
 from radocc.models.layers import FPNNeck, ImageBackbone, build_decoder, conv3d_block
 from radocc.ops import VoxelGrid
 from radocc.ops.stereo import plane_sweep_cost, plane_sweep_grid
-from radocc.ops.voxel_pool import frustum_points, voxel_pool, voxel_pool_index, warp_volume
+from radocc.ops.voxel_pool import frustum_points, voxel_pool, voxel_pool_index, voxel_pool_outer, warp_volume
 
 
 def depth_evidence(depth: Tensor) -> Tensor:
@@ -165,16 +165,22 @@ class LSSViewTransform(nn.Module):
 
         ``cam`` (M, 27), each view's :func:`camera_aware_input`: required with ``camera_aware`` and refused
         without it."""
-        depth, context = self._depth_and_context(f, cost, cam)
-        d = len(self.depths)
-        used = depth
-        if depth_bins is not None:
-            onehot = nn.functional.one_hot(depth_bins.clamp(min=0), d).movedim(-1, 1).to(depth.dtype)
-            used = torch.where((depth_bins >= 0)[:, None], onehot, depth)
+        depth, used, context = self._lift_factors(f, depth_bins, cost, cam)
         lifted = used[:, None] * context[:, :, None]  # (M, C, D, h, w)
         if self.evidence:
             lifted = torch.cat([lifted, depth_evidence(used)], 1)
         return depth, lifted.permute(0, 2, 3, 4, 1)
+
+    def _lift_factors(self, f: Tensor, depth_bins: Tensor | None, cost: Tensor | None,
+                      cam: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """The two factors of :meth:`lift`'s outer product: the predicted depth probabilities (M, D, h, w), the
+        ones lifted with (the oracle's one-hot bins where given) and the context (M, C, h, w)."""
+        depth, context = self._depth_and_context(f, cost, cam)
+        used = depth
+        if depth_bins is not None:
+            onehot = nn.functional.one_hot(depth_bins.clamp(min=0), len(self.depths)).movedim(-1, 1).to(depth.dtype)
+            used = torch.where((depth_bins >= 0)[:, None], onehot, depth)
+        return depth, used, context
 
     def finish(self, vol: Tensor) -> Tensor:
         """The pooled sums (B, out_channels, X, Y, Z) as the volume the encoder takes: ``log1p`` of the
@@ -212,12 +218,18 @@ class LSSViewTransform(nn.Module):
             if kh > 1:
                 cost = nn.functional.avg_pool2d(cost, kh)
         cam = camera_aware_input(K, cam2ego, img_aug, bda, image_hw).flatten(0, 1) if self.camera_aware else None
-        depth, lifted = self.lift(feats.flatten(0, 1), None if depth_bins is None else depth_bins.flatten(0, 1), cost, cam)
-        lifted = lifted.view(b, n, len(self.depths), h, w, self.out_channels)
+        bins = None if depth_bins is None else depth_bins.flatten(0, 1)
         with torch.no_grad():
             pts = frustum_points(K, cam2ego, img_aug, bda, (h, w), image_hw, self.depths)
             index, inside = voxel_pool_index(pts, self.grid)
-        return self.finish(voxel_pool(lifted, index, inside, b, self.grid)), depth.view(b, n, -1, h, w)
+        if self.evidence:  # the evidence channels are no outer product: pool the formed frustum features
+            depth, lifted = self.lift(feats.flatten(0, 1), bins, cost, cam)
+            lifted = lifted.view(b, n, len(self.depths), h, w, self.out_channels)
+            return self.finish(voxel_pool(lifted, index, inside, b, self.grid)), depth.view(b, n, -1, h, w)
+        depth, used, context = self._lift_factors(feats.flatten(0, 1), bins, cost, cam)
+        vol = voxel_pool_outer(used.view(b, n, *used.shape[1:]), context.view(b, n, *context.shape[1:]), index, inside,
+                               b, self.grid)
+        return vol, depth.view(b, n, -1, h, w)
 
 
 def lift_feature_shape(image_hw: tuple[int, int], lift_upsample: int = 1, stride: int = 16) -> tuple[int, int]:

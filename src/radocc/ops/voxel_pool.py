@@ -1,7 +1,9 @@
 """LSS view transform pieces: frustum points, voxel-pool indices, scatter-add pooling, volume warping.
 
 Pure tensor functions (BEVDet's "voxel pooling" by index/scatter-add with indices computed once per
-batch geometry and reused for every channel).
+batch geometry and reused for every channel). :func:`voxel_pool_outer` pools the LSS outer product of depth
+and context without forming it (BEVPoolv2's idea, in PyTorch ops with a hand-written backward); its
+reference is :func:`voxel_pool` of the formed product, which it is tested against.
 """
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from torch import Tensor
 
 from radocc.ops.grid import VoxelGrid, float32_geometry
 
-__all__ = ["frustum_points", "voxel_pool_index", "voxel_pool", "warp_volume"]
+__all__ = ["frustum_points", "voxel_pool_index", "voxel_pool", "voxel_pool_outer", "warp_volume"]
 
 
 @float32_geometry
@@ -67,6 +69,55 @@ def voxel_pool(features: Tensor, index: Tensor, inside: Tensor, batch_size: int,
     acc = torch.promote_types(features.dtype, torch.float32)
     vol = features.new_zeros(n + 1, c, dtype=acc).index_add(0, flat_i, features.reshape(-1, c).to(acc))
     return vol[:n].view(batch_size, *grid.shape, c).permute(0, 4, 1, 2, 3).contiguous()
+
+
+class _OuterPool(torch.autograd.Function):
+    """out[r] += vals[i] * ctx[cols[i]] for every point i with rows[i] = r; the backward by hand, so that
+    neither pass keeps a (points, C) tensor for autograd."""
+
+    @staticmethod
+    def forward(fctx, vals: Tensor, rows: Tensor, cols: Tensor, ctx: Tensor, n: int) -> Tensor:
+        fctx.save_for_backward(vals, rows, cols, ctx)
+        return ctx.new_zeros(n, ctx.shape[1]).index_add_(0, rows, ctx[cols] * vals[:, None])
+
+    @staticmethod
+    def backward(fctx, grad: Tensor):
+        vals, rows, cols, ctx = fctx.saved_tensors
+        g = grad[rows]  # (P, C): each point's voxel's gradient
+        g_vals = (g * ctx[cols]).sum(1) if fctx.needs_input_grad[0] else None
+        g_ctx = torch.zeros_like(ctx).index_add_(0, cols, g * vals[:, None]) if fctx.needs_input_grad[3] else None
+        return g_vals, None, None, g_ctx, None
+
+
+def voxel_pool_outer(depth: Tensor, context: Tensor, index: Tensor, inside: Tensor, batch_size: int,
+                     grid: VoxelGrid) -> Tensor:
+    """The LSS pooling of ``depth`` x ``context`` without forming their outer product.
+
+    Equal to ``voxel_pool((depth[:, :, :, None] * context[:, :, None]).permute(0, 1, 3, 4, 5, 2), ...)`` (the
+    lifted (B, N, D, h, w, C) frustum features summed into their voxels) up to the order of the sums: every
+    frustum point inside the grid adds its depth probability times its pixel's context vector to its
+    voxel. Points outside the grid are dropped first (a data-dependent count, so this is the training path;
+    the ONNX export pools its own way), and neither pass materialises the (B, N, D, h, w, C) product, which
+    at the study_hr preset is 27 M values, two thirds of them outside the grid.
+
+    Args:
+        depth: (B, N, D, h, w) per-bin weights (the lift's depth probabilities).
+        context: (B, N, C, h, w) per-pixel features.
+        index, inside: (B, N, D, h, w) from :func:`voxel_pool_index` on the frustum points.
+    Returns:
+        (B, C, X, Y, Z), in at least float32 (as :func:`voxel_pool`).
+    """
+    b, n, d, h, w = depth.shape
+    c = context.shape[2]
+    if tuple(context.shape) != (b, n, c, h, w) or tuple(index.shape) != (b, n, d, h, w) or index.shape != inside.shape:
+        raise ValueError(f"voxel_pool_outer: depth {tuple(depth.shape)}, context {tuple(context.shape)}, index "
+                         f"{tuple(index.shape)} and inside {tuple(inside.shape)} do not match")
+    acc = torch.promote_types(torch.promote_types(depth.dtype, context.dtype), torch.float32)
+    sel = inside.reshape(-1).nonzero().squeeze(1)  # flat (b, n, d, y, x) of the points inside
+    cols = (sel // (d * h * w)) * (h * w) + sel % (h * w)  # their pixel (b, n, y, x)
+    ctx = context.to(acc).permute(0, 1, 3, 4, 2).reshape(b * n * h * w, c)
+    vol = _OuterPool.apply(depth.to(acc).reshape(-1)[sel], index.reshape(-1)[sel], cols, ctx, batch_size * grid.num_voxels)
+    return vol.view(batch_size, *grid.shape, c).permute(0, 4, 1, 2, 3).contiguous()
 
 
 @float32_geometry
