@@ -498,3 +498,17 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, c
     (tmp_path / "runs" / "baseline-s0" / "partial.json").write_text('{"config": "other", "teacher_stamp": null}')
     ensure_run(base, "baseline", variant, 0, 8, tmp_path / "world", tmp_path, tmp_path / "t.ckpt", progress=False)
     assert calls[-1] is False
+    # a run interrupted before a config field was added (its partial.json lacks it) resumes: the field's default
+    # is what it ran with
+    import dataclasses
+    import json
+
+    from radocc.commands.ablate import variant_config
+
+    cfg = json.loads(json.dumps(dataclasses.asdict(variant_config(base, variant, 0, 8, tmp_path / "world"))))
+    del cfg["student"]["channels_last"]
+    torch.save({"global_step": 5}, tmp_path / "runs" / "baseline-s0" / "last.ckpt")
+    (tmp_path / "runs" / "baseline-s0" / "run.json").unlink()
+    (tmp_path / "runs" / "baseline-s0" / "partial.json").write_text(json.dumps({"config": json.dumps(cfg), "teacher_stamp": None}))
+    meta = ensure_run(base, "baseline", variant, 0, 8, tmp_path / "world", tmp_path, tmp_path / "t.ckpt", progress=False)
+    assert calls[-1] is True and meta["resumed_at_step"] == 5

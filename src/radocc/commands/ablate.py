@@ -362,11 +362,12 @@ def ensure_run(base, name: str, variant: dict, seed: int, steps: int, world: Pat
     skips = cfg.train.epochs > 0 and cfg.train.skip_bad_samples
     length = f"up to {steps} steps, less the bad samples skipped" if skips else f"{steps} steps"
     # a run of this config that was interrupted (partial.json beside its last checkpoint) continues
-    # where its checkpoint stopped: train(resume=True) gives the uninterrupted run's weights
+    # where its checkpoint stopped: train(resume=True) gives the uninterrupted run's weights; "this config"
+    # as for a finished run (same_config: a field added since counts as its default)
     partial_path = run_dir / "partial.json"
     partial = json.loads(partial_path.read_text()) if partial_path.exists() else {}
     start = 0
-    if partial.get("config") == cfg_json and partial.get("teacher_stamp") == stamp:
+    if same_config(partial.get("config"), cfg) and partial.get("teacher_stamp") == stamp:
         state = _ckpt_state(ckpt)  # None (missing or unreadable): train anew
         start = int(state.get("global_step", 0)) if state is not None else 0
     again = f", resuming at step {start}" if start else ""
