@@ -2,7 +2,7 @@
 process: the same weights, the same random inputs of the preset's size (``radocc profile``'s: batch 1, six cameras,
 CE on the logits), alternated over ``--rounds`` so that a machine whose speed drifts moves every row alike.
 
-    python benchmarks/student_step.py --config study_hr [--precision 32,bf16-mixed] [--rounds 3] [--json out.json]
+    python benchmarks/student_step.py --config study_hr [--precision 32,bf16-mixed] [--rounds 10] [--json out.json]
 
 The steps:
   formed          the LSS lift forms the (N, D, h, w, C) depth x context product and pools it
@@ -10,7 +10,9 @@ The steps:
   pooled          the lift pools the product without forming it (``voxel_pool_outer``, the training path)
   pooled_nhwc     and the backbone + neck in the channels-last memory format ([student] channels_last)
 Each is timed whole (forward, CE, backward) and in its image part alone (backbone + neck forward and backward, a
-mean of the features as the loss), the median over ``--repeats`` after a warm-up, then the median over the rounds.
+mean of the features as the loss): one warm-up each, then every row in turn for ``--repeats`` steps (their median),
+round after round; the median over the rounds. This machine's speed moves by a fifth within seconds: many short
+rounds, not a few long ones.
 The ratio printed is the row's time over the formed step's at the same precision (below 1: faster).
 """
 from __future__ import annotations
@@ -56,15 +58,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="study_hr")
     ap.add_argument("--precision", default="32", help="comma-separated: 32, bf16-mixed")
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
+    from radocc._runtime import keep_freed_memory
     from radocc.commands.profile import _inputs
     from radocc.engine.module import check_precision
     from radocc.models import build_student
+
+    keep_freed_memory()  # as radocc train and radocc profile run: freed heap reused, not faulted in anew
 
     cfg, inp = _inputs(args.config, args.threads)
     precisions = args.precision.split(",")
@@ -90,7 +95,6 @@ def main(argv: list[str] | None = None) -> int:
         m.zero_grad(set_to_none=True)
 
     def timed(fn, *a):
-        fn(*a)
         ts = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
@@ -98,13 +102,16 @@ def main(argv: list[str] | None = None) -> int:
             ts.append(time.perf_counter() - t0)
         return statistics.median(ts)
 
-    parts = (("step", step), ("image", image_part))
-    rows = {(p, part, name): [] for p in precisions for part, _ in parts for name in STEPS
+    parts = {"step": step, "image": image_part}
+    rows = {(p, part, name): [] for p in precisions for part in parts for name in STEPS
             if not (part == "image" and name == "pooled")}  # the pooling is not in the image part
+    for p, part, name in rows:  # one warm-up each, then the rows in turn, round after round
+        with _pool_path(formed=name == "formed"):
+            parts[part](models[name], p)
     for r in range(args.rounds):
         for p, part, name in rows:
             with _pool_path(formed=name == "formed"):
-                rows[(p, part, name)].append(timed(dict(parts)[part], models[name], p))
+                rows[(p, part, name)].append(timed(parts[part], models[name], p))
         print(f"round {r + 1}: " + ", ".join(f"{p} {part} {name} {ts[-1]:.3f} s" for (p, part, name), ts in rows.items()),
               flush=True)
     med = {k: statistics.median(v) for k, v in rows.items()}

@@ -40,7 +40,7 @@ def test_voxel_pool_outer_equals_the_formed_product_and_its_gradient():
     # by hand: voxel 0 of batch 0, channel 0 is the sum of depth x context over the points inside it
     sel = (index[0] == 0) & inside[0]
     hand = sum(float(depth[0, i, k, y, x].detach() * context[0, i, 0, y, x].detach()) for i, k, y, x in sel.nonzero().tolist())
-    assert abs(float(out[0, 0, 0, 0, 0]) - hand) < 1e-12
+    assert abs(float(out[0, 0, 0, 0, 0].detach()) - hand) < 1e-12
 
 
 def test_voxel_pool_outer_gradcheck():

@@ -71,21 +71,36 @@ def voxel_pool(features: Tensor, index: Tensor, inside: Tensor, batch_size: int,
     return vol[:n].view(batch_size, *grid.shape, c).permute(0, 4, 1, 2, 3).contiguous()
 
 
+def _bag_offsets(ids: Tensor, n: int) -> Tensor:
+    """Start of each of ``n`` bags in ``ids`` sorted ascending (empty bags included)."""
+    off = torch.zeros(n, dtype=torch.long, device=ids.device)
+    off[1:] = torch.bincount(ids, minlength=n).cumsum(0)[:-1]
+    return off
+
+
 class _OuterPool(torch.autograd.Function):
-    """out[r] += vals[i] * ctx[cols[i]] for every point i with rows[i] = r; the backward by hand, so that
-    neither pass keeps a (points, C) tensor for autograd."""
+    """out[r] = sum of vals[i] * ctx[cols[i]] over the points i with rows[i] = r, for points sorted by ``cols``.
+
+    Both passes are weighted bag sums (``F.embedding_bag``: gather, scale and add in one kernel, no (points, C)
+    tensor): the forward over the points sorted by voxel, the context's gradient over the points as given (by
+    pixel); the weights' gradient is a row-wise dot of the voxels' gradients and the pixels' context."""
 
     @staticmethod
     def forward(fctx, vals: Tensor, rows: Tensor, cols: Tensor, ctx: Tensor, n: int) -> Tensor:
         fctx.save_for_backward(vals, rows, cols, ctx)
-        return ctx.new_zeros(n, ctx.shape[1]).index_add_(0, rows, ctx[cols] * vals[:, None])
+        order = torch.argsort(rows)
+        return F.embedding_bag(cols[order], ctx, _bag_offsets(rows, n), mode="sum", per_sample_weights=vals[order])
 
     @staticmethod
     def backward(fctx, grad: Tensor):
         vals, rows, cols, ctx = fctx.saved_tensors
-        g = grad[rows]  # (P, C): each point's voxel's gradient
-        g_vals = (g * ctx[cols]).sum(1) if fctx.needs_input_grad[0] else None
-        g_ctx = torch.zeros_like(ctx).index_add_(0, cols, g * vals[:, None]) if fctx.needs_input_grad[3] else None
+        grad = grad.contiguous()
+        g_ctx = g_vals = None
+        if fctx.needs_input_grad[3]:
+            g_ctx = F.embedding_bag(rows, grad, _bag_offsets(cols, ctx.shape[0]), mode="sum", per_sample_weights=vals)
+        if fctx.needs_input_grad[0]:
+            p, c = len(rows), ctx.shape[1]
+            g_vals = torch.bmm(grad.index_select(0, rows).view(p, 1, c), ctx.index_select(0, cols).view(p, c, 1)).view(p)
         return g_vals, None, None, g_ctx, None
 
 
@@ -93,7 +108,7 @@ def voxel_pool_outer(depth: Tensor, context: Tensor, index: Tensor, inside: Tens
                      grid: VoxelGrid) -> Tensor:
     """The LSS pooling of ``depth`` x ``context`` without forming their outer product.
 
-    Equal to ``voxel_pool((depth[:, :, :, None] * context[:, :, None]).permute(0, 1, 3, 4, 5, 2), ...)`` (the
+    Equal to ``voxel_pool((depth[:, :, :, None] * context[:, :, None]).permute(0, 1, 2, 4, 5, 3), ...)`` (the
     lifted (B, N, D, h, w, C) frustum features summed into their voxels) up to the order of the sums: every
     frustum point inside the grid adds its depth probability times its pixel's context vector to its
     voxel. Points outside the grid are dropped first (a data-dependent count, so this is the training path;
@@ -113,10 +128,12 @@ def voxel_pool_outer(depth: Tensor, context: Tensor, index: Tensor, inside: Tens
         raise ValueError(f"voxel_pool_outer: depth {tuple(depth.shape)}, context {tuple(context.shape)}, index "
                          f"{tuple(index.shape)} and inside {tuple(inside.shape)} do not match")
     acc = torch.promote_types(torch.promote_types(depth.dtype, context.dtype), torch.float32)
-    sel = inside.reshape(-1).nonzero().squeeze(1)  # flat (b, n, d, y, x) of the points inside
-    cols = (sel // (d * h * w)) * (h * w) + sel % (h * w)  # their pixel (b, n, y, x)
-    ctx = context.to(acc).permute(0, 1, 3, 4, 2).reshape(b * n * h * w, c)
-    vol = _OuterPool.apply(depth.to(acc).reshape(-1)[sel], index.reshape(-1)[sel], cols, ctx, batch_size * grid.num_voxels)
+    by_pixel = (0, 1, 3, 4, 2)  # points in (b, n, y, x, d) order: a pixel's bins together, pixels ascending
+    sel = inside.permute(by_pixel).reshape(-1).nonzero().squeeze(1)
+    cols = sel // d  # each point's pixel, the row of ``ctx``
+    ctx = context.to(acc).permute(by_pixel).reshape(b * n * h * w, c)
+    vals = depth.to(acc).permute(by_pixel).reshape(-1)[sel]
+    vol = _OuterPool.apply(vals, index.permute(by_pixel).reshape(-1)[sel], cols, ctx, batch_size * grid.num_voxels)
     return vol.view(batch_size, *grid.shape, c).permute(0, 4, 1, 2, 3).contiguous()
 
 
