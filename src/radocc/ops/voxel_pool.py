@@ -52,6 +52,11 @@ def voxel_pool_index(points: Tensor, grid: VoxelGrid) -> tuple[Tensor, Tensor]:
     return flat, inside
 
 
+def _as_volume(vol: Tensor, batch_size: int, grid: VoxelGrid) -> Tensor:
+    """Pooled voxel rows (B * X * Y * Z, C) as the volume (B, C, X, Y, Z)."""
+    return vol.view(batch_size, *grid.shape, vol.shape[-1]).permute(0, 4, 1, 2, 3).contiguous()
+
+
 def voxel_pool(features: Tensor, index: Tensor, inside: Tensor, batch_size: int, grid: VoxelGrid) -> Tensor:
     """Sum features of points into their voxels.
 
@@ -68,7 +73,7 @@ def voxel_pool(features: Tensor, index: Tensor, inside: Tensor, batch_size: int,
     # sums in at least float32: a bfloat16 feature (autocast) would lose its low bits to every point added
     acc = torch.promote_types(features.dtype, torch.float32)
     vol = features.new_zeros(n + 1, c, dtype=acc).index_add(0, flat_i, features.reshape(-1, c).to(acc))
-    return vol[:n].view(batch_size, *grid.shape, c).permute(0, 4, 1, 2, 3).contiguous()
+    return _as_volume(vol[:n], batch_size, grid)
 
 
 def _bag_offsets(ids: Tensor, n: int) -> Tensor:
@@ -134,7 +139,7 @@ def voxel_pool_outer(depth: Tensor, context: Tensor, index: Tensor, inside: Tens
     ctx = context.to(acc).permute(by_pixel).reshape(b * n * h * w, c)
     vals = depth.to(acc).permute(by_pixel).reshape(-1)[sel]
     vol = _OuterPool.apply(vals, index.permute(by_pixel).reshape(-1)[sel], cols, ctx, batch_size * grid.num_voxels)
-    return vol.view(batch_size, *grid.shape, c).permute(0, 4, 1, 2, 3).contiguous()
+    return _as_volume(vol, batch_size, grid)
 
 
 @float32_geometry
