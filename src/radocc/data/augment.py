@@ -67,8 +67,42 @@ def sample_image_aug(rng: np.random.Generator | None, orig_hw: tuple[int, int], 
     return image_aug_matrix(s, (crop_x, crop_y), flip, rot, w, h)
 
 
+def _pixel_shift(img_aug: Tensor, in_hw: tuple[int, int], out_hw: tuple[int, int]) -> tuple[slice, slice, bool] | None:
+    """The source rows, the source columns and whether they are mirrored, where the 3x3 matrix moves
+    whole pixels only (unit scale, no rotation, an optional horizontal flip, integer shifts) and the
+    output lies inside the original image; None otherwise."""
+    (sx, kx, tx), (ky, sy, ty), last = img_aug.detach().double().cpu().tolist()
+    if abs(sx) != 1.0 or sy != 1.0 or kx != 0.0 or ky != 0.0 or last != [0.0, 0.0, 1.0] \
+            or tx != round(tx) or ty != round(ty):
+        return None
+    (h0, w0), (h, w) = in_hw, out_hw
+    tx, ty = int(round(tx)), int(round(ty))
+    # pixel centre u + 0.5 comes from u - tx (sx = 1) or tx - 1 - u (sx = -1); v + 0.5 from v - ty
+    x0 = -tx if sx > 0 else tx - w
+    if not (0 <= x0 and x0 + w <= w0 and 0 <= -ty and h - ty <= h0):
+        return None
+    return slice(-ty, h - ty), slice(x0, x0 + w), sx < 0
+
+
 def warp_image(image: Tensor, img_aug: Tensor, out_hw: tuple[int, int]) -> Tensor:
-    """Bilinear warp of (C, H0, W0) by the 3x3 matrix into (C, H, W); outside the original image: 0."""
+    """Bilinear warp of (C, H0, W0) by the 3x3 matrix into (C, H, W); outside the original image: 0.
+
+    Where the matrix moves whole pixels only (no rescale or rotation, an optional flip: the study
+    presets' augmentation, and every resize-free evaluation) the warp is a crop and a mirror, taken by
+    indexing: exactly the bilinear values (``grid_sample``'s float32 sampling grid is off by ~3e-5 there)
+    at a fraction of its cost."""
+    c, h0, w0 = image.shape
+    h, w = out_hw
+    shift = _pixel_shift(img_aug, (h0, w0), (h, w))
+    if shift is not None:
+        rows, cols, mirror = shift
+        out = image[:, rows, cols]
+        return out.flip(-1) if mirror else out.clone()
+    return warp_image_bilinear(image, img_aug, out_hw)
+
+
+def warp_image_bilinear(image: Tensor, img_aug: Tensor, out_hw: tuple[int, int]) -> Tensor:
+    """:func:`warp_image` by ``grid_sample`` always (its reference, and its path for any matrix)."""
     c, h0, w0 = image.shape
     h, w = out_hw
     v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5, indexing="ij")
