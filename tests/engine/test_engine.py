@@ -600,3 +600,32 @@ def test_lift_upsample_reaches_more_voxels(world):
     r = lift_reach(cfg, str(world / "index.json"), "train", (1, 4), max_samples=2)
     assert set(r) == {1, 4}
     assert all(0 <= v <= 1 for v in r[1].values()) and r[4]["driveable_surface"] > r[1]["driveable_surface"]
+
+
+def test_fused_adamw_clips_as_lightning_does_and_steps_like_the_default(world, tmp_path):
+    """[train] fused_optimizer: Lightning's bf16 plugin refuses to clip for a fused optimizer, so the module clips
+    itself, to the norm Lightning's clip gives; a step equals the default AdamW's up to rounding; bf16 trains."""
+    cfg = _cfg()
+    index = str(world / "index.json")
+
+    def run(name, steps, **kw):
+        c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=steps, **kw))
+        return load_checkpoint(train(c, index, "baseline", tmp_path / name, progress=False))[2]
+
+    default, fused = run("default", 1), run("fused", 1, fused_optimizer=True)
+    floats = [k for k in default if default[k].is_floating_point()]
+    assert max(float((default[k] - fused[k]).abs().max()) for k in floats) < 1e-6
+    bf16 = run("bf16", 2, fused_optimizer=True, precision="bf16-mixed", grad_clip=0.05)
+    start = OccupancyModule(cfg, "baseline").model.state_dict()  # same seed, same initialisation
+    assert all(torch.isfinite(bf16[k]).all() for k in floats)
+    assert max(float((bf16[k] - start[k]).abs().max()) for k in floats if not k.startswith("backbone")) > 1e-4
+
+    m = OccupancyModule(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, precision="bf16-mixed",
+                                                                           fused_optimizer=True)), "baseline")
+    opt = m.configure_optimizers()["optimizer"]
+    params = [p for g in opt.param_groups for p in g["params"]]
+    for i, p in enumerate(params):
+        p.grad = torch.full_like(p, 0.01 * (i % 3 + 1))
+    m.configure_gradient_clipping(opt, 0.5, "norm")
+    # the norm of 11 M float32 gradients is itself good to ~1e-4 (torch's clip computes it so too)
+    assert float(torch.linalg.vector_norm(torch.stack([p.grad.double().norm() for p in params]))) == pytest.approx(0.5, rel=1e-3)

@@ -379,9 +379,20 @@ class OccupancyModule(L.LightningModule):
             flag = self.all_gather(flag)
         return [r for r, f in enumerate(flag.reshape(-1).tolist()) if f]
 
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None):
+        """Lightning's mixed-precision plugin refuses to clip the gradients of an optimizer that unscales
+        them itself (fused AdamW), a GradScaler's concern; bf16 has no scaler (float16, which has one, is
+        refused by ``[train] precision``), so there the clip is Lightning's own norm clip over the
+        optimizer's parameters, done here."""
+        if self.cfg.train.fused_optimizer and gradient_clip_val:
+            torch.nn.utils.clip_grad_norm_([p for g in optimizer.param_groups for p in g["params"]], gradient_clip_val)
+            return
+        super().configure_gradient_clipping(optimizer, gradient_clip_val, gradient_clip_algorithm)
+
     def configure_optimizers(self):
         t = self.cfg.train
-        opt = torch.optim.AdamW(param_groups(self.model, t.lr, t.backbone_lr_mult), lr=t.lr, weight_decay=t.weight_decay)
+        opt = torch.optim.AdamW(param_groups(self.model, t.lr, t.backbone_lr_mult), lr=t.lr, weight_decay=t.weight_decay,
+                                **({"fused": True} if t.fused_optimizer else {}))
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, t))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
