@@ -6,9 +6,9 @@ world's real samples, side by side in one process: every variant in turn for ``-
         [--index outputs/study_hr/world/index.json] [--steps 30] [--rounds 3] [--json out.json]
 
 A variant's step here is the one ``radocc study`` trains it with (its resolved config, the preset's pretrained
-backbone when ``--pretrained`` is given, checkpoints off), timed from the end of its third step to the end of its
-last: its data loading, forward, losses, backward, clipping and optimizer step, no start-up. Baseline-stage
-variants only (a distiller needs a teacher). The ratio printed is each row's median over the first variant's
+backbone when ``--pretrained`` is given, checkpoints off), timed as benchmarks/train_step.py's Lightning row (from
+the end of its second step to the end of its last): its data loading, forward, losses, backward, clipping and
+optimizer step, no start-up. Baseline-stage variants only (a distiller needs a teacher). The ratio printed is each row's median over the first variant's
 (below 1: faster); the last column is what ``--steps 2200`` would take at that pace.
 """
 from __future__ import annotations
@@ -17,33 +17,13 @@ import argparse
 import dataclasses
 import statistics
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
-
-
-def step_seconds(cfg, index: str, steps: int) -> float:
-    """Seconds a step in ``radocc.engine.run.train``'s loop, over steps 4.. (the first three are start-up)."""
-    import lightning as L
-
-    from radocc.engine.run import train
-
-    class Clock(L.Callback):
-        def __init__(self):
-            self.ends = []
-
-        def on_train_batch_end(self, *a):
-            self.ends.append(time.perf_counter())
-
-    clock = Clock()
-    with tempfile.TemporaryDirectory() as tmp:
-        train(cfg, index, "baseline", tmp, max_steps=steps + 3, progress=False, callbacks=[clock])
-    return (clock.ends[-1] - clock.ends[2]) / (len(clock.ends) - 3)
+from train_step import lightning_step  # noqa: E402
 
 
 def main(argv=None):
@@ -73,13 +53,13 @@ def main(argv=None):
     base = load_config(args.config)
     cfgs = {}
     for n in names:
-        cfg = variant_config(base, variants[n], 0, args.steps + 3, Path(args.index).parent)
+        cfg = variant_config(base, variants[n], 0, args.steps + 2, Path(args.index).parent)
         cfgs[n] = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, checkpoint_every=10**9),
                                       student=dataclasses.replace(cfg.student, pretrained=args.pretrained))
     times: dict[str, list[float]] = {n: [] for n in names}
     for r in range(args.rounds):
         for n in names:
-            times[n].append(step_seconds(cfgs[n], args.index, args.steps))
+            times[n].append(lightning_step(cfgs[n], args.index, args.steps))
             print(f"round {r + 1} {n}: {times[n][-1]:.3f} s a step", flush=True)
     med = {n: statistics.median(v) for n, v in times.items()}
     print(f"{args.config} on {args.index}, {args.threads} threads, {args.steps} steps a row, median of {args.rounds} rounds:")
