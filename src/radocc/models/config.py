@@ -234,9 +234,9 @@ class TrainConfig:
     """Gradient-norm clip."""
     fused_optimizer: bool = False
     """AdamW's fused implementation (``torch.optim.AdamW(fused=True)``: one kernel over all parameters)
-    instead of its default multi-tensor one: the same update up to float rounding, in about a third of its
-    time on a CPU (12 M parameters: 5.0 ms against 13.8 on 2 Zen 5 cores). Off by default so that runs
-    cached before it stay reproducible."""
+    instead of its default (on a CPU, a loop of small ops per parameter): the same update up to float
+    rounding, in about a third of its time (12 M parameters: 5.0 ms against 13.8 on 2 Zen 5 cores). Off by
+    default so that runs cached before it stay reproducible."""
     precision: str = "32"
     """Lightning's training precision: ``"32"`` (float32) or ``"bf16-mixed"`` (the forward passes of the
     model and of a distillation's frozen teacher under bfloat16 autocast; every loss, the rendering and
