@@ -616,7 +616,10 @@ def test_fused_adamw_clips_as_lightning_does_and_steps_like_the_default(world, t
     floats = [k for k in default if default[k].is_floating_point()]
     assert max(float((default[k] - fused[k]).abs().max()) for k in floats) < 1e-6
     bf16 = run("bf16", 2, fused_optimizer=True, precision="bf16-mixed", grad_clip=0.05)
-    start = OccupancyModule(cfg, "baseline").model.state_dict()  # same seed, same initialisation
+    import lightning as L
+
+    L.seed_everything(cfg.train.seed)  # as train() does before it builds the module: the run's initial weights
+    start = OccupancyModule(cfg, "baseline").model.state_dict()
     assert all(torch.isfinite(bf16[k]).all() for k in floats)
     assert max(float((bf16[k] - start[k]).abs().max()) for k in floats if not k.startswith("backbone")) > 1e-4
 

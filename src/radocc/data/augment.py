@@ -91,9 +91,7 @@ def warp_image(image: Tensor, img_aug: Tensor, out_hw: tuple[int, int]) -> Tenso
     presets' augmentation, and every resize-free evaluation) the warp is a crop and a mirror, taken by
     indexing: exactly the bilinear values (``grid_sample``'s float32 sampling grid is off by ~3e-5 there)
     at a fraction of its cost."""
-    c, h0, w0 = image.shape
-    h, w = out_hw
-    shift = _pixel_shift(img_aug, (h0, w0), (h, w))
+    shift = _pixel_shift(img_aug, tuple(image.shape[-2:]), out_hw)
     if shift is not None:
         rows, cols, mirror = shift
         out = image[:, rows, cols]
