@@ -84,20 +84,21 @@ def state_mismatches(own: dict, state: dict, name: str = "model", limit: int = 8
 
 
 class ImageBackbone(nn.Module):
-    """Stride-16 and stride-32 features (C4, C5) from a torchvision ResNet or a timm Swin; with
+    """Stride-16 and stride-32 features (C4, C5) from a torchvision ResNet, a timm Swin or a timm
+    convolutional net with five stages (``regnet*``: RegNetX/Y, whose stage widths suit CPU steps); with
     ``c3=True`` the stride-8 C3 first. ``forward`` returns the tuple, finest first.
 
     ``frozen_stages`` (ResNet only, mmdet's meaning): -1 trains everything; k >= 0 freezes the stem
     (conv1 + bn1) and ``layer1`` .. ``layerk``: no gradient, batch norms kept in eval mode, so their
-    backward pass is never run. ``channels_last`` (ResNet only): its weights and its input in the NHWC
-    memory format, and so its features."""
+    backward pass is never run. ``channels_last`` (ResNet and RegNet): its weights and its input in the
+    NHWC memory format, and so its features."""
 
     def __init__(self, name: str, weights: str | None = None, image_size: tuple[int, int] = (256, 704),
                  c3: bool = False, frozen_stages: int = -1, channels_last: bool = False) -> None:
         super().__init__()
         self.with_c3 = c3
-        if channels_last and not name.startswith("resnet"):
-            raise ValueError(f"[student] channels_last is implemented for ResNet backbones, not {name!r}")
+        if channels_last and not name.startswith(("resnet", "regnet")):
+            raise ValueError(f"[student] channels_last is implemented for ResNet and RegNet backbones, not {name!r}")
         self.channels_last = channels_last
         if not -1 <= frozen_stages <= 4:
             raise ValueError(f"[student] frozen_stages must be in -1..4, got {frozen_stages}")
@@ -132,8 +133,23 @@ class ImageBackbone(nn.Module):
             self.net, self.kind = net, "swin"
             self.out_channels = list(net.feature_info.channels())
             self.c2_channels = None
+        elif name.startswith("regnet"):
+            import timm
+
+            if name not in timm.list_models("regnet*"):
+                raise ValueError(f"unknown backbone {name!r}: timm has no such RegNet (e.g. regnetx_004, regnety_002)")
+            full = timm.create_model(name, pretrained=False)
+            load_weights(full, weights, name, unused=("head.",))
+            # strides 4, 8, 16, 32 (s1 .. s4); its module names are the full model's, so the weights copy over
+            net = timm.create_model(name, pretrained=False, features_only=True, out_indices=(1, 2, 3, 4))
+            net.load_state_dict({k: v for k, v in full.state_dict().items() if not k.startswith("head.")})
+            self.net, self.kind = net, "timm_cnn"
+            ch = list(net.feature_info.channels())
+            self.out_channels, self.c2_channels = (ch[1:] if c3 else ch[2:]), ch[0]
+            if channels_last:
+                self.to(memory_format=torch.channels_last)
         else:
-            raise ValueError(f"unknown backbone {name!r} (torchvision resnet* or timm swin*)")
+            raise ValueError(f"unknown backbone {name!r} (torchvision resnet*, timm regnet* or timm swin*)")
 
     @classmethod
     def for_student(cls, s, frozen: bool = True) -> "ImageBackbone":
@@ -158,8 +174,14 @@ class ImageBackbone(nn.Module):
             c4 = self.c4(c3)
             out = (c3, c4, self.c5(c4)) if self.with_c3 else (c4, self.c5(c4))
             return (c2, *out) if with_c2 else out
+        if self.kind == "timm_cnn":
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            c2, *out = self.net(x)
+            out = out if self.with_c3 else out[1:]
+            return (c2, *out) if with_c2 else tuple(out)
         if with_c2:
-            raise ValueError("C2 features are implemented for ResNet backbones")
+            raise ValueError("C2 features are implemented for ResNet and RegNet backbones")
         return tuple(f.permute(0, 3, 1, 2).contiguous() for f in self.net(x))  # timm swin is NHWC
 
 
