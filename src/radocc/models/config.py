@@ -29,8 +29,9 @@ class StudentConfig:
     """Camera-only student (BEVDet/BEVStereo-style)."""
 
     backbone: str = "resnet50"
-    """torchvision ``resnet18/34/50/101``, timm ``regnet*`` (e.g. ``regnetx_004``: half ResNet-18's
-    forward + backward on a CPU) or timm ``swin_base_patch4_window12_384``."""
+    """torchvision ``resnet18/34/50/101``, timm ``regnet*`` (e.g. ``regnetx_004``: 0.40x ResNet-18's
+    forward + backward in float32 and 0.62x in bf16 on a 2-core CPU, ``benchmarks/backbone_step.py``) or
+    timm ``swin_base_patch4_window12_384``."""
     backbone_weights: str | None = None
     """Path to backbone weights (.pth, e.g. torchvision's ImageNet ResNet); None = random init. Nothing
     is downloaded."""
