@@ -8,7 +8,7 @@ import torch
 
 from radocc.models import CameraStudent, FusionTeacher, build_student, load_config
 from radocc.models.layers import ImageBackbone
-from radocc.models.pretrain import load_pretrained
+from radocc.models.pretrain import load_pretrained, pretrained_state
 
 NAME = "regnetx_004"
 
@@ -77,8 +77,7 @@ def test_a_regnet_pretraining_loads_into_the_student_and_the_teacher_and_a_resne
 
     cfg = _cfg()
     ckpt = pretrain(cfg, load_index(tiny_world / "index.json"), tmp_path / "pre", progress=False)
-    state = {k[len("model."):]: v for k, v in torch.load(ckpt, weights_only=True)["state_dict"].items()
-             if k.startswith(("model.backbone.", "model.neck."))}
+    _, state = pretrained_state(ckpt)  # its backbone + neck
     assert any(k.startswith("backbone.net.s4.") for k in state)
     cfg = dataclasses.replace(cfg, student=dataclasses.replace(cfg.student, pretrained=str(ckpt)),
                               teacher=dataclasses.replace(cfg.teacher, pretrained=str(ckpt)))

@@ -121,8 +121,6 @@ class ImageBackbone(nn.Module):
             self.frozen = stages[: frozen_stages + 1]
             for m in self.frozen:
                 m.requires_grad_(False)
-            if channels_last:
-                self.to(memory_format=torch.channels_last)
         elif name.startswith("swin"):
             import timm
 
@@ -146,10 +144,10 @@ class ImageBackbone(nn.Module):
             self.net, self.kind = net, "timm_cnn"
             ch = list(net.feature_info.channels())
             self.out_channels, self.c2_channels = (ch[1:] if c3 else ch[2:]), ch[0]
-            if channels_last:
-                self.to(memory_format=torch.channels_last)
         else:
             raise ValueError(f"unknown backbone {name!r} (torchvision resnet*, timm regnet* or timm swin*)")
+        if channels_last:  # ResNet or RegNet (refused above for the others)
+            self.to(memory_format=torch.channels_last)
 
     @classmethod
     def for_student(cls, s, frozen: bool = True) -> "ImageBackbone":
@@ -166,17 +164,15 @@ class ImageBackbone(nn.Module):
 
     def forward(self, x: Tensor, with_c2: bool = False) -> tuple[Tensor, ...]:
         """The features, finest first; ``with_c2`` (ResNet only): ``layer1``'s stride-4 C2 before them."""
+        if self.channels_last:  # ResNet or RegNet
+            x = x.contiguous(memory_format=torch.channels_last)
         if self.kind == "resnet":
-            if self.channels_last:
-                x = x.contiguous(memory_format=torch.channels_last)
             c2 = self.stem[:5](x)  # conv1, bn1, relu, maxpool, layer1
             c3 = self.stem[5](c2)
             c4 = self.c4(c3)
             out = (c3, c4, self.c5(c4)) if self.with_c3 else (c4, self.c5(c4))
             return (c2, *out) if with_c2 else out
         if self.kind == "timm_cnn":
-            if self.channels_last:
-                x = x.contiguous(memory_format=torch.channels_last)
             c2, *out = self.net(x)
             out = out if self.with_c3 else out[1:]
             return (c2, *out) if with_c2 else tuple(out)
