@@ -36,6 +36,34 @@ def student_inputs(model: torch.nn.Module, batch: dict) -> dict:
     return out
 
 
+PER_CAMERA_KEYS = {"images": 1, "K": 1, "cam2ego": 1, "img_aug": 1, "segments": 1, "history_images": 2}
+"""The batch's per-camera fields and their camera axis (``history_images`` is (B, T, N, 3, H, W))."""
+
+
+def draw_cameras(num_cameras: int, k: int, seed: int, step: int) -> Tensor:
+    """(k,) sorted indices of the cameras a ``[train] cameras_per_step = k`` step trains on, a function of
+    (seed, step) alone, so a resumed run draws the same ones."""
+    if not 0 < k <= num_cameras:
+        raise ValueError(f"[train] cameras_per_step must be in 1..{num_cameras} (the sample's cameras), got {k}")
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + step + 7_777_777)
+    return torch.randperm(num_cameras, generator=gen)[:k].sort().values
+
+
+def camera_subset(batch: dict, cameras: Tensor, grid) -> dict:
+    """The batch restricted to ``cameras`` (indices along its camera axis), plus ``view_mask`` (B, X, Y, Z):
+    the voxels of ``grid`` those cameras see (:func:`radocc.ops.visibility.voxels_in_view`), which the
+    student's losses intersect with their mask. Fields that are not per camera pass unchanged."""
+    from radocc.ops.visibility import voxels_in_view
+
+    out = dict(batch)
+    for key, axis in PER_CAMERA_KEYS.items():
+        if key in out:
+            out[key] = out[key].index_select(axis, cameras.to(out[key].device))
+    out["view_mask"] = voxels_in_view(grid, out["K"], out["cam2ego"], out["img_aug"], out["bda"],
+                                      tuple(out["images"].shape[-2:]))
+    return out
+
+
 def float32_outputs(out: dict) -> dict:
     """A model's outputs with every floating tensor (and list of them) as float32: what a forward under
     bfloat16 autocast returns, made ready for losses computed in float32; float32 tensors pass as they are."""
@@ -245,6 +273,11 @@ class OccupancyModule(L.LightningModule):
         check_precision(t.precision)
         if t.ray_pixels not in RAY_PIXELS:
             raise ValueError(f"[train] ray_pixels must be one of {RAY_PIXELS}, got {t.ray_pixels!r}")
+        if t.cameras_per_step < 0:
+            raise ValueError(f"[train] cameras_per_step must be >= 0 (0 = every camera), got {t.cameras_per_step}")
+        if t.cameras_per_step and stage != "teacher" and cfg.student.kind == "tpv":
+            raise ValueError("[train] cameras_per_step restricts the voxel losses to the cameras drawn; the TPV "
+                             "student's point Lovasz is not restricted (set cameras_per_step = 0)")
         if not 0.0 < t.render_scale <= 1.0:
             raise ValueError(f"[train] render_scale must be in (0, 1], got {t.render_scale}")
         if stage == "distill":
@@ -274,8 +307,12 @@ class OccupancyModule(L.LightningModule):
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         # both forwards under the precision plugin's autocast (bfloat16 for "bf16-mixed"), the losses and the
         # rendering in float32
+        tout = self._teacher_outputs(batch)  # a frozen teacher sees every camera
+        k = self.cfg.train.cameras_per_step
+        if k and self.stage != "teacher":
+            cams = draw_cameras(batch["images"].shape[1], k, self.cfg.train.seed, self.global_step)
+            batch = camera_subset(batch, cams, self.cfg.grid.build())
         out = float32_outputs(self(batch))
-        tout = self._teacher_outputs(batch)
         with torch.autocast(self.device.type, enabled=False):
             return self._training_losses(batch, out, tout)
 
@@ -303,6 +340,8 @@ class OccupancyModule(L.LightningModule):
             target, mask = torch.stack([a for a, _ in tm]), torch.stack([m for _, m in tm])
         else:
             target, mask = batch["semantics"], select_mask(batch, t.loss_mask)
+        if "view_mask" in batch:  # [train] cameras_per_step: only what the drawn cameras see
+            mask = batch["view_mask"] if mask is None else mask & batch["view_mask"]
         losses = {"loss_occ": occupancy_loss(out["logits"], target, mask, weight)}
         if t.lambda_lovasz > 0 and self.stage != "teacher":
             if self.cfg.student.kind == "tpv":  # TPVFormer: at the lidarseg points, the 16 classes

@@ -239,6 +239,14 @@ class TrainConfig:
     instead of its default (on a CPU, a loop of small ops per parameter): the same update up to float
     rounding, in about a third of its time (12 M parameters: 5.0 ms against 13.8 on 2 Zen 5 cores). Off by
     default so that runs cached before it stay reproducible."""
+    cameras_per_step: int = 0
+    """Students only: each training step feeds the student this many of the sample's cameras, drawn
+    anew every step from (seed, step), and its occupancy, Lovasz and depth losses count only the voxels
+    those cameras see (:func:`radocc.ops.visibility.voxels_in_view`) within the loss mask; the rendered
+    losses cast their rays from those cameras; a distiller's frozen teacher still sees every camera,
+    and prob / feature KD still cover the whole grid. The backbone's cost falls with the number of
+    views. 0 = every camera (the default); evaluation always uses every camera. The teacher stage
+    ignores it (it trains on every camera)."""
     precision: str = "32"
     """Lightning's training precision: ``"32"`` (float32) or ``"bf16-mixed"`` (the forward passes of the
     model and of a distillation's frozen teacher under bfloat16 autocast; every loss, the rendering and
