@@ -11,6 +11,7 @@ from torch import Tensor
 from radocc.classes import FREE
 from radocc.distill import RenderedDistillation, feature_kd_loss, prob_kd_loss
 from radocc.models import FusionTeacher, ModelConfig, build_student
+from radocc.ops.grid import float32_geometry
 from radocc.ops.lovasz import lovasz_softmax
 
 STAGES = ("teacher", "baseline", "distill")
@@ -61,6 +62,24 @@ def camera_subset(batch: dict, cameras: Tensor, grid) -> dict:
             out[key] = out[key].index_select(axis, cameras.to(out[key].device))
     out["view_mask"] = voxels_in_view(grid, out["K"], out["cam2ego"], out["img_aug"], out["bda"],
                                       tuple(out["images"].shape[-2:]))
+    return out
+
+
+@float32_geometry  # the pixel transform stays float32 inside the bf16 step
+def coarse_batch(batch: dict, size: tuple[int, int]) -> dict:
+    """The batch with its camera images (and history images) resized to ``size`` and ``img_aug`` rescaled with
+    them (:func:`radocc.ops.rays.resize_images`); per-camera segment maps follow by nearest neighbour. Every
+    geometric target (LiDAR depth bins, rays) is computed from these, so they follow too."""
+    from radocc.ops.rays import resize_images
+
+    out = dict(batch)
+    out["images"], out["img_aug"] = resize_images(batch["images"], batch["img_aug"], size)
+    if "history_images" in batch:
+        out["history_images"], _ = resize_images(batch["history_images"], None, size)
+    if "segments" in batch:
+        seg = batch["segments"]
+        out["segments"] = F.interpolate(seg.flatten(0, 1)[:, None].float(), size=tuple(size), mode="nearest"
+                                        )[:, 0].to(seg.dtype).view(*seg.shape[:2], *size)
     return out
 
 
@@ -278,6 +297,10 @@ class OccupancyModule(L.LightningModule):
         if t.cameras_per_step and stage != "teacher" and cfg.student.kind == "tpv":
             raise ValueError("[train] cameras_per_step restricts the voxel losses to the cameras drawn; the TPV "
                              "student's point Lovasz is not restricted (set cameras_per_step = 0)")
+        if not 0.0 <= t.coarse_until < 1.0:
+            raise ValueError(f"[train] coarse_until must be in [0, 1), got {t.coarse_until}")
+        if t.coarse_until > 0 and min(t.coarse_image_size) < 1:
+            raise ValueError(f"[train] coarse_until > 0 needs a coarse_image_size (H, W) >= 1, got {t.coarse_image_size}")
         if not 0.0 < t.render_scale <= 1.0:
             raise ValueError(f"[train] render_scale must be in (0, 1], got {t.render_scale}")
         if stage == "distill":
@@ -307,11 +330,13 @@ class OccupancyModule(L.LightningModule):
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         # both forwards under the precision plugin's autocast (bfloat16 for "bf16-mixed"), the losses and the
         # rendering in float32
-        tout = self._teacher_outputs(batch)  # a frozen teacher sees every camera
-        k = self.cfg.train.cameras_per_step
-        if k and self.stage != "teacher":
-            cams = draw_cameras(batch["images"].shape[1], k, self.cfg.train.seed, self.global_step)
+        tout = self._teacher_outputs(batch)  # a frozen teacher sees every camera at full size
+        t = self.cfg.train
+        if t.cameras_per_step and self.stage != "teacher":
+            cams = draw_cameras(batch["images"].shape[1], t.cameras_per_step, t.seed, self.global_step)
             batch = camera_subset(batch, cams, self.cfg.grid.build())
+        if self.stage != "teacher" and self.global_step < int(t.coarse_until * t.max_steps):
+            batch = coarse_batch(batch, tuple(t.coarse_image_size))
         out = float32_outputs(self(batch))
         with torch.autocast(self.device.type, enabled=False):
             return self._training_losses(batch, out, tout)
@@ -360,13 +385,15 @@ class OccupancyModule(L.LightningModule):
             else:
                 t_logits = tout["logits"]
             losses.update(self._render_losses(batch, t_logits, out["logits"]))
+            view = batch.get("view_mask")  # [train] cameras_per_step: the KD terms too count what the cameras see
             if t.lambda_prob_kd > 0:
-                losses["loss_prob_kd"] = prob_kd_term(t, tout["logits"], out["logits"])
+                losses["loss_prob_kd"] = prob_kd_term(t, tout["logits"], out["logits"],
+                                                      view if t.prob_kd_axis == "class" else None)
             if t.lambda_feature_kd > 0:
                 f_t, f_s = tout["features"], out["features"]
                 if f_t.shape[1] != f_s.shape[1]:
                     f_t = f_t[:, : f_s.shape[1]]  # the teacher's fused features are at least as wide
-                losses["loss_feature_kd"] = t.lambda_feature_kd * feature_kd_loss(f_t, f_s)
+                losses["loss_feature_kd"] = t.lambda_feature_kd * feature_kd_loss(f_t, f_s, view)
         if self.stage == "baseline" and self.distill is not None:
             losses.update(self._render_losses(batch, None, out["logits"]))
         loss = sum(losses.values())
@@ -465,11 +492,12 @@ def rendered_distillation(cfg: ModelConfig, t=None) -> RenderedDistillation:
                                 lambda_render_depth=t.lambda_render_depth, lambda_render_sem=t.lambda_render_sem)
 
 
-def prob_kd_term(t, teacher_logits: Tensor, student_logits: Tensor) -> Tensor:
+def prob_kd_term(t, teacher_logits: Tensor, student_logits: Tensor, mask: Tensor | None = None) -> Tensor:
     """The ``[train]`` table ``t``'s weighted occupancy-logit KD: ``lambda_prob_kd`` x :func:`prob_kd_loss`
-    at its temperature, axis and reduction, on (B, C+1, X, Y, Z) teacher and student logits."""
-    return t.lambda_prob_kd * prob_kd_loss(teacher_logits, student_logits, t.prob_kd_temperature, axis=t.prob_kd_axis,
-                                           reduction=t.prob_kd_reduction)
+    at its temperature, axis and reduction, on (B, C+1, X, Y, Z) teacher and student logits, over the
+    (B, X, Y, Z) voxels of ``mask`` (None: all)."""
+    return t.lambda_prob_kd * prob_kd_loss(teacher_logits, student_logits, t.prob_kd_temperature, mask=mask,
+                                           axis=t.prob_kd_axis, reduction=t.prob_kd_reduction)
 
 
 def rendered_losses(distill: RenderedDistillation, cfg: ModelConfig, batch: dict, teacher_logits: Tensor | None,

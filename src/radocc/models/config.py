@@ -243,10 +243,17 @@ class TrainConfig:
     """Students only: each training step feeds the student this many of the sample's cameras, drawn
     anew every step from (seed, step), and its occupancy, Lovasz and depth losses count only the voxels
     those cameras see (:func:`radocc.ops.visibility.voxels_in_view`) within the loss mask; the rendered
-    losses cast their rays from those cameras; a distiller's frozen teacher still sees every camera,
-    and prob / feature KD still cover the whole grid. The backbone's cost falls with the number of
-    views. 0 = every camera (the default); evaluation always uses every camera. The teacher stage
+    losses cast their rays from those cameras, and prob KD (over classes) and feature KD count those
+    voxels too; a distiller's frozen teacher still sees every camera. The backbone's cost falls with the
+    number of views. 0 = every camera (the default); evaluation always uses every camera. The teacher stage
     ignores it (it trains on every camera)."""
+    coarse_image_size: tuple[int, int] = (0, 0)
+    """Progressive resizing (fast.ai's; EfficientNetV2's progressive learning): the first ``coarse_until``
+    of the run's steps train a student on its images resized to this (H, W) (bilinear, the pixel transform
+    rescaled with them: :func:`radocc.ops.rays.resize_images`), the rest at ``[student] image_size``.
+    The backbone's cost falls with the pixels. (0, 0) = off; the teacher stage ignores it."""
+    coarse_until: float = 0.0
+    """Fraction of ``max_steps`` trained at ``coarse_image_size``, in [0, 1)."""
     precision: str = "32"
     """Lightning's training precision: ``"32"`` (float32) or ``"bf16-mixed"`` (the forward passes of the
     model and of a distillation's frozen teacher under bfloat16 autocast; every loss, the rendering and
