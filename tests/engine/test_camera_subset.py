@@ -20,6 +20,14 @@ def _cfg(**train_kw):
     return dataclasses.replace(cfg, student=s, teacher=te, train=tr)
 
 
+def _jitter(module, scale=0.05):
+    """Noise on every weight: a fresh model's zero-started heads give near-constant logits, which would make
+    losses over different voxels agree."""
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(scale * torch.randn_like(p))
+
+
 @pytest.fixture(scope="module")
 def batch(tiny_world):
     from radocc.data.dataset import OccDataset, collate
@@ -63,6 +71,7 @@ def test_student_step_trains_on_the_drawn_cameras_and_their_voxels(batch):
     torch.manual_seed(0)
     cfg = _cfg(cameras_per_step=2)
     m = OccupancyModule(cfg, "baseline").eval()  # eval: batch norm as a fixed function, so two forwards agree
+    _jitter(m)
     cams = draw_cameras(6, 2, cfg.train.seed, 0)
     sub = camera_subset(batch, cams, cfg.grid.build())
     seen = []
@@ -100,7 +109,9 @@ def test_distiller_step_sees_the_teacher_on_every_camera_and_kd_on_the_drawn_vox
     torch.manual_seed(0)
     cfg = _cfg(cameras_per_step=3, lambda_rdc=0.0, lambda_sad=0.0, lambda_kl=0.0, lambda_prob_kd=1.0)
     teacher = FusionTeacher(cfg).eval()
+    _jitter(teacher)
     m = OccupancyModule(cfg, "distill", teacher=teacher).eval()
+    _jitter(m)
     sub = camera_subset(batch, draw_cameras(6, 3, cfg.train.seed, 0), cfg.grid.build())
     with torch.no_grad():
         loss = m.training_step(batch, 0)

@@ -44,7 +44,8 @@ def test_one_camera_sees_its_field_of_view():
     assert not seen[0][ix((-3.5, 0.5, 0.5))]  # behind
     assert not seen[0][ix((0.5, 3.5, 0.5))]   # outside the horizontal field
     assert not seen[0][ix((3.5, 2.5, 1.5))]   # above it: z 1.5 > 0.4 x = 1.4
-    assert int(seen.sum()) == int(_by_hand().sum()) == 36
+    # x = 1.5 / 2.5 / 3.5: 2 heights (z = +-0.5) x 2 / 4 / 6 columns (|y| < 1.2 / 2.0 / 2.8); x = 0.5 sees none
+    assert int(seen.sum()) == int(_by_hand().sum()) == 24
 
 
 def test_cameras_are_a_union_and_a_flip_of_the_image_sees_the_same():
