@@ -68,3 +68,20 @@ def test_warp_volume_samples_in_float32_and_returns_the_input_dtype():
         half = warp_volume(vol.bfloat16(), T[None], grid)
     assert torch.equal(same, ref)
     assert half.dtype == torch.bfloat16 and torch.allclose(half.float(), ref, atol=0.05)
+
+
+def test_resize_images_keeps_the_pixel_transform_float32_under_bf16_autocast():
+    """A teacher at another camera size (and a progressive-resizing step) resizes inside the bf16 forward; the
+    rescaled img_aug must stay the float32 one, or the frustum's img_aug @ K mixes dtypes."""
+    from radocc.ops.rays import resize_images
+
+    images = torch.rand(1, 6, 3, 32, 88)
+    aug = torch.eye(3).expand(1, 6, 3, 3).clone()
+    aug[..., 0, 2] = 3.3
+    ref_images, ref_aug = resize_images(images, aug, (16, 44))
+    with torch.autocast(**BF16):
+        got_images, got_aug = resize_images(images, aug, (16, 44))
+        K, T = nuscenes_rig(16, 44)
+        frustum_points(K[None], T[None], got_aug, torch.eye(4)[None], (2, 3), (16, 44), torch.arange(1.0, 10.0))
+    assert got_aug.dtype == torch.float32 and torch.equal(got_aug, ref_aug)
+    torch.testing.assert_close(got_images.float(), ref_images, atol=1e-2, rtol=0)

@@ -11,7 +11,6 @@ from torch import Tensor
 from radocc.classes import FREE
 from radocc.distill import RenderedDistillation, feature_kd_loss, prob_kd_loss
 from radocc.models import FusionTeacher, ModelConfig, build_student
-from radocc.ops.grid import float32_geometry
 from radocc.ops.lovasz import lovasz_softmax
 
 STAGES = ("teacher", "baseline", "distill")
@@ -65,7 +64,6 @@ def camera_subset(batch: dict, cameras: Tensor, grid) -> dict:
     return out
 
 
-@float32_geometry  # the pixel transform stays float32 inside the bf16 step
 def coarse_batch(batch: dict, size: tuple[int, int]) -> dict:
     """The batch with its camera images (and history images) resized to ``size`` and ``img_aug`` rescaled with
     them (:func:`radocc.ops.rays.resize_images`); per-camera segment maps follow by nearest neighbour. Every

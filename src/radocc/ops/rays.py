@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from radocc.ops.grid import VoxelGrid
+from radocc.ops.grid import VoxelGrid, float32_geometry
 
 __all__ = [
     "Rays",
@@ -256,6 +256,7 @@ def scale_image_grid(img_aug: Tensor | None, image_hw: tuple[int, int], scale: f
     return _rescaled_aug(img_aug, (h, w), (hs, ws), batch_shape), (hs, ws)
 
 
+@float32_geometry  # a teacher or a progressive-resizing step resizes inside the bf16 forward: the transform stays float32
 def _rescaled_aug(img_aug: Tensor | None, hw: tuple[int, int], new_hw: tuple[int, int], batch_shape, dtype=None,
                   device=None) -> Tensor:
     """``diag(W'/W, H'/H, 1) @ img_aug``: original-image pixels -> pixels of the same image at (H', W');
