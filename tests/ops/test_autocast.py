@@ -84,4 +84,4 @@ def test_resize_images_keeps_the_pixel_transform_float32_under_bf16_autocast():
         K, T = nuscenes_rig(16, 44)
         frustum_points(K[None], T[None], got_aug, torch.eye(4)[None], (2, 3), (16, 44), torch.arange(1.0, 10.0))
     assert got_aug.dtype == torch.float32 and torch.equal(got_aug, ref_aug)
-    torch.testing.assert_close(got_images.float(), ref_images, atol=1e-2, rtol=0)
+    assert got_images.dtype == torch.float32 and torch.equal(got_images, ref_images)  # CPU autocast keeps upsampling float32
