@@ -81,5 +81,6 @@ def test_teacher_ignores_it_and_refusals(batch):
         assert float(a.training_step(batch, 0)) == pytest.approx(float(b.training_step(batch, 0)), rel=1e-6)
     with pytest.raises(ValueError, match=r"coarse_until must be in \[0, 1\)"):
         OccupancyModule(_cfg(coarse_image_size=(16, 44), coarse_until=1.0), "baseline")
-    with pytest.raises(ValueError, match="needs a coarse_image_size"):
-        OccupancyModule(_cfg(coarse_until=0.5), "baseline")
+    for size in ((0, 0), (16.5, 44)):
+        with pytest.raises(ValueError, match="needs a coarse_image_size of two whole numbers"):
+            OccupancyModule(_cfg(coarse_until=0.5, coarse_image_size=size), "baseline")

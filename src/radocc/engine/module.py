@@ -70,6 +70,7 @@ def coarse_batch(batch: dict, size: tuple[int, int]) -> dict:
     geometric target (LiDAR depth bins, rays) is computed from these, so they follow too."""
     from radocc.ops.rays import resize_images
 
+    size = tuple(int(v) for v in size)
     out = dict(batch)
     out["images"], out["img_aug"] = resize_images(batch["images"], batch["img_aug"], size)
     if "history_images" in batch:
@@ -297,8 +298,9 @@ class OccupancyModule(L.LightningModule):
                              "student's point Lovasz is not restricted (set cameras_per_step = 0)")
         if not 0.0 <= t.coarse_until < 1.0:
             raise ValueError(f"[train] coarse_until must be in [0, 1), got {t.coarse_until}")
-        if t.coarse_until > 0 and min(t.coarse_image_size) < 1:
-            raise ValueError(f"[train] coarse_until > 0 needs a coarse_image_size (H, W) >= 1, got {t.coarse_image_size}")
+        if t.coarse_until > 0 and (min(t.coarse_image_size) < 1 or any(int(v) != v for v in t.coarse_image_size)):
+            raise ValueError(f"[train] coarse_until > 0 needs a coarse_image_size of two whole numbers (H, W) >= 1, "
+                             f"got {t.coarse_image_size}")
         if not 0.0 < t.render_scale <= 1.0:
             raise ValueError(f"[train] render_scale must be in (0, 1], got {t.render_scale}")
         if stage == "distill":

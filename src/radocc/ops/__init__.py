@@ -29,6 +29,7 @@ from radocc.ops.samplers import (
     sample_uniform,
     traverse_voxels,
 )
+from radocc.ops.visibility import voxels_in_view
 
 __all__ = [
     "VoxelGrid", "Rays", "generate_rays", "pixel_to_ray", "ray_aabb_intersect", "rays_from_pixels",
@@ -36,5 +37,5 @@ __all__ = [
     "authors_step", "traverse_voxels", "ray_depth_scale", "RenderOutput",
     "VolumeRenderer", "make_samples", "packed_to_padded", "render_samples", "render_volume",
     "render_weight_from_density", "density_from_labels", "density_from_logits",
-    "semantics_from_logits",
+    "semantics_from_logits", "voxels_in_view",
 ]
