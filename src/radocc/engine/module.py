@@ -332,11 +332,12 @@ class OccupancyModule(L.LightningModule):
         # rendering in float32
         tout = self._teacher_outputs(batch)  # a frozen teacher sees every camera at full size
         t = self.cfg.train
-        if t.cameras_per_step and self.stage != "teacher":
-            cams = draw_cameras(batch["images"].shape[1], t.cameras_per_step, t.seed, self.global_step)
-            batch = camera_subset(batch, cams, self.cfg.grid.build())
-        if self.stage != "teacher" and self.global_step < int(t.coarse_until * t.max_steps):
-            batch = coarse_batch(batch, tuple(t.coarse_image_size))
+        if self.stage != "teacher":  # the students' cheaper steps; the teacher stage trains on every full-size camera
+            if t.cameras_per_step:
+                cams = draw_cameras(batch["images"].shape[1], t.cameras_per_step, t.seed, self.global_step)
+                batch = camera_subset(batch, cams, self.cfg.grid.build())
+            if self.global_step < int(t.coarse_until * t.max_steps):
+                batch = coarse_batch(batch, tuple(t.coarse_image_size))
         out = float32_outputs(self(batch))
         with torch.autocast(self.device.type, enabled=False):
             return self._training_losses(batch, out, tout)

@@ -13,7 +13,7 @@ from torch import Tensor
 
 from radocc.ops.grid import float32_geometry
 
-__all__ = ["project_points", "depth_map_from_points", "pixel_maps_from_points", "depth_bin_index", "patch_depth_bins"]
+__all__ = ["project_points", "in_image", "depth_map_from_points", "pixel_maps_from_points", "depth_bin_index", "patch_depth_bins"]
 
 
 @float32_geometry
@@ -42,6 +42,13 @@ def project_points(points: Tensor, K: Tensor, cam2ego: Tensor, img_aug: Tensor, 
     return uv, z
 
 
+def in_image(uv: Tensor, z: Tensor, image_hw: tuple[int, int], min_depth: float = 0.0) -> Tensor:
+    """Whether each projected point (:func:`project_points`' ``uv``, ``z``) lies in front of its camera
+    (z-depth > ``min_depth``) and inside its (H, W) image: 0 <= u < W and 0 <= v < H."""
+    H, W = image_hw
+    return (z > min_depth) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
+
+
 def _patch_index(uv: Tensor, z: Tensor, image_hw: tuple[int, int], feat_hw: tuple[int, int], min_depth: float
                  ) -> tuple[Tensor, Tensor]:
     """(N, P) flat index view * h * w + row * w + col of each projected point's patch, and whether it counts."""
@@ -49,7 +56,7 @@ def _patch_index(uv: Tensor, z: Tensor, image_hw: tuple[int, int], feat_hw: tupl
     h, w = feat_hw
     col = torch.floor(uv[..., 0] * (w / W)).long()
     row = torch.floor(uv[..., 1] * (h / H)).long()
-    ok = (z > min_depth) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
+    ok = in_image(uv, z, image_hw, min_depth)
     view = torch.arange(uv.shape[0], device=uv.device)[:, None].expand_as(col)
     return view * h * w + row.clamp(0, h - 1) * w + col.clamp(0, w - 1), ok
 

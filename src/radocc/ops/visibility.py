@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from radocc.ops.depth import project_points
+from radocc.ops.depth import in_image, project_points
 from radocc.ops.grid import VoxelGrid, float32_geometry
 
 __all__ = ["voxels_in_view"]
@@ -33,11 +33,9 @@ def voxels_in_view(grid: VoxelGrid, K: Tensor, cam2ego: Tensor, img_aug: Tensor,
     if K.dim() != 4 or cam2ego.dim() != 4 or img_aug.dim() != 4:
         raise ValueError(f"K, cam2ego and img_aug must be (B, N, ...), got {tuple(K.shape)}, {tuple(cam2ego.shape)}, "
                          f"{tuple(img_aug.shape)}")
-    H, W = image_hw
     centres = grid.centers(device=K.device, dtype=K.dtype).reshape(-1, 3)
     out = []
     for b in range(K.shape[0]):
         uv, z = project_points(centres, K[b], cam2ego[b], img_aug[b], None if bda is None else bda[b])
-        seen = (z > min_depth) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
-        out.append(seen.any(0).reshape(grid.shape))
+        out.append(in_image(uv, z, image_hw, min_depth).any(0).reshape(grid.shape))
     return torch.stack(out)
