@@ -7,7 +7,8 @@ import dataclasses
 import pytest
 import torch
 
-from radocc.engine.module import OccupancyModule, camera_subset, coarse_batch, draw_cameras, occupancy_loss
+from radocc.engine.module import (OccupancyModule, camera_subset, coarse_batch, draw_cameras, occupancy_loss,
+                                  render_grid, segments_on_grid)
 from radocc.models import load_config
 from radocc.ops.rays import resize_images
 from radocc.ops.visibility import voxels_in_view
@@ -129,16 +130,20 @@ def test_distiller_step_sees_the_teacher_on_every_camera_and_kd_on_the_drawn_vox
     assert abs(float(whole) - float(ref)) > 1e-4
 
 
-def test_coarse_batch_resizes_images_transform_and_segments(batch):
+def test_coarse_batch_resizes_images_and_transform_keeps_segments_whole(batch):
     c = coarse_batch(batch, (16, 44))
-    assert c["images"].shape == (1, 6, 3, 16, 44) and c["segments"].shape == (1, 6, 16, 44)
+    assert c["images"].shape == (1, 6, 3, 16, 44)
     scale = torch.diag(torch.tensor([44 / 88, 16 / 32, 1.0]))
     torch.testing.assert_close(c["img_aug"], scale @ batch["img_aug"])
     # a 2x reduction of the bilinear kind averages each 2 x 2 block
     torch.testing.assert_close(c["images"][0, 0, :, 3, 5], batch["images"][0, 0, :, 6:8, 10:12].mean((-1, -2)))
-    # segment ids are picked, not blended: nearest keeps the top-left pixel of each block
-    assert torch.equal(c["segments"], batch["segments"][:, :, ::2, ::2])
-    for key in ("K", "cam2ego", "bda", "semantics", "points"):
+    # segment maps stay whole; on the coarse render grid each pixel takes the full image's segment under its
+    # centre: coarse pixel i spans full pixels 2i, 2i + 1 and its centre, 2i + 1, falls at the start of the second
+    img_aug, hw = render_grid(c, 1.0)
+    assert hw == (16, 44)
+    assert torch.equal(segments_on_grid(c["segments"], hw), batch["segments"][:, :, 1::2, 1::2])
+    assert not torch.equal(batch["segments"][:, :, ::2, ::2], batch["segments"][:, :, 1::2, 1::2])  # the rule matters
+    for key in ("K", "cam2ego", "bda", "semantics", "points", "segments"):
         assert c[key] is batch[key], key
 
 

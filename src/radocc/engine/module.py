@@ -66,8 +66,10 @@ def camera_subset(batch: dict, cameras: Tensor, grid) -> dict:
 
 def coarse_batch(batch: dict, size: tuple[int, int]) -> dict:
     """The batch with its camera images (and history images) resized to ``size`` and ``img_aug`` rescaled with
-    them (:func:`radocc.ops.rays.resize_images`); per-camera segment maps follow by nearest neighbour. Every
-    geometric target (LiDAR depth bins, rays) is computed from these, so they follow too."""
+    them (:func:`radocc.ops.rays.resize_images`). Every geometric target (LiDAR depth bins, rays) is computed
+    from these, so they follow too. Segment maps stay at full size: the rendered losses map them onto their
+    render grid by the pixel-centre rule (:func:`segments_on_grid`), so each ray takes the segment at its
+    pixel's centre in the full image, one resampling instead of two."""
     from radocc.ops.rays import resize_images
 
     size = tuple(int(v) for v in size)
@@ -75,10 +77,6 @@ def coarse_batch(batch: dict, size: tuple[int, int]) -> dict:
     out["images"], out["img_aug"] = resize_images(batch["images"], batch["img_aug"], size)
     if "history_images" in batch:
         out["history_images"], _ = resize_images(batch["history_images"], None, size)
-    if "segments" in batch:
-        seg = batch["segments"]
-        out["segments"] = F.interpolate(seg.flatten(0, 1)[:, None].float(), size=tuple(size), mode="nearest"
-                                        )[:, 0].to(seg.dtype).view(*seg.shape[:2], *size)
     return out
 
 
