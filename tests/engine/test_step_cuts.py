@@ -169,6 +169,23 @@ def test_student_step_trains_on_coarse_images_until_the_switch(batch):
     assert abs(float(loss_coarse) - float(loss_full)) > 1e-4
 
 
+def test_coarse_distiller_step_gives_each_ray_the_full_images_segment_under_its_centre(batch):
+    from radocc.models import FusionTeacher
+
+    torch.manual_seed(0)
+    cfg = _cfg(coarse_image_size=(16, 44), coarse_until=0.5, render_scale=1.0)  # RDC + RSC, SAD on
+    assert cfg.train.lambda_sad > 0
+    teacher = FusionTeacher(cfg).eval()
+    m = OccupancyModule(cfg, "distill", teacher=teacher).eval()
+    seen, forward = [], m.distill.forward
+    m.distill.forward = lambda *a, **kw: seen.append((a[4], kw["segments"])) or forward(*a, **kw)
+    with torch.no_grad():
+        loss = m.training_step(batch, 0)
+    hw, segments = seen[0]
+    assert hw == (16, 44) and torch.isfinite(loss)
+    assert torch.equal(segments, batch["segments"][:, :, 1::2, 1::2])
+
+
 def test_teacher_ignores_coarse_images_and_refusals(batch):
     torch.manual_seed(0)
     a = OccupancyModule(_cfg(coarse_image_size=(16, 44), coarse_until=0.5), "teacher").eval()
