@@ -96,6 +96,29 @@ def test_summary_pairs_seeds_and_says_whether_a_mean_clears_the_baselines_two_st
     assert "| +2.08 (1) | - |" in table
 
 
+def test_summary_takes_its_deltas_pairs_and_bar_against_the_named_baseline(tmp_path):
+    # the progressive-resizing regime (docs/results.md, thirty-sixth part): baseline_coarse50 28.74 / 29.76 / 28.91
+    # (29.14 ± 0.55; bar 30.23 unrounded, the part's 30.24 from the rounded values), Hinton KD in that regime 31.40 at
+    # seed 0; no variant named "baseline" in the table
+    rows = {"baseline_coarse50": [{"miou": v, "lidarseg_miou": 1.0, "seed": s} for s, v in enumerate([28.74, 29.76, 28.91])],
+            "prob_kd_coarse50": [{"miou": 31.40, "lidarseg_miou": 1.0, "seed": 0}]}
+    table, out = summarize(rows, {n: {} for n in rows}, "val", baseline="baseline_coarse50")
+    assert "baseline_coarse50 + 2 std = 30.23 (29.14 + 2 x 0.55, 3 seeds)" in table
+    assert "| Δ vs baseline_coarse50 |" in table
+    assert "| prob_kd_coarse50 |  | 0 | 31.40 | +2.26 | 1.00 | +2.66 (1) | yes (1 seed) |" in table
+    assert "| baseline_coarse50 |  | 0,1,2 | 29.14 ± 0.55 | - | 1.00 ± 0.00 | - | - |" in table
+    # taken against "baseline", which is not in the table: no delta, no pair, no bar
+    table, out = summarize(rows, {n: {} for n in rows}, "val")
+    assert "2 std =" not in table and out["prob_kd_coarse50"]["paired_delta"] == []
+    # a --baseline that names no variant: refused before anything is read or written
+    args = argparse.Namespace(variants="baseline", seeds="0", world=str(tmp_path / "w"), eval_index=None, split="val",
+                              teacher=None, out=str(tmp_path / "o"), config="tiny", steps=1, threads=1, table=None,
+                              variants_file=str(VARIANTS), quiet=True, cached_only=True, baseline="nope")
+    with pytest.raises(SystemExit, match="--baseline 'nope': no such variant"):
+        run(args)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_teacher_evaluation_is_cached_beside_it_until_it_or_the_index_changes(tmp_path, monkeypatch):
     import os
 

@@ -421,8 +421,10 @@ def teacher_eval(teacher: Path, eval_index: Path, split: str, rayiou: bool = Fal
     return res
 
 
-def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: dict | None = None) -> tuple[str, dict]:
-    """The mean ± std table of the runs per variant, with deltas against the baseline's mean and, given
+def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: dict | None = None,
+              baseline: str = "baseline") -> tuple[str, dict]:
+    """The mean ± std table of the runs per variant, with deltas against the mean of ``baseline`` (a
+    variant name: the reference row, by default the one named so) and, given
     the ``teacher``'s evaluation, its row and the share of the baseline-to-teacher gap each variant
     closes, ``(variant - baseline) / (teacher - baseline)`` on the mean (Occ3D / lidarseg mIoU; "-"
     where the teacher is not above the baseline).
@@ -448,19 +450,19 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
     def diff(v, b):
         return f"{v - b:+.2f}" if v == v and b == b else "-"
 
-    base, base_sd = ms([r["miou"] for r in rows.get("baseline", [])])
-    base_l = ms([r["lidarseg_miou"] for r in rows.get("baseline", [])])[0]
-    base_by_seed = {r["seed"]: r["miou"] for r in rows.get("baseline", []) if r["miou"] == r["miou"]}
+    base, base_sd = ms([r["miou"] for r in rows.get(baseline, [])])
+    base_l = ms([r["lidarseg_miou"] for r in rows.get(baseline, [])])[0]
+    base_by_seed = {r["seed"]: r["miou"] for r in rows.get(baseline, []) if r["miou"] == r["miou"]}
     n_base = len(base_by_seed)
     bar = base + 2 * base_sd if n_base > 1 else math.nan
     out = {}
-    head = "| Variant | What | Seeds | mIoU | Δ vs baseline | lidarseg mIoU |"
+    head = f"| Variant | What | Seeds | mIoU | Δ vs {baseline} | lidarseg mIoU |"
     if teacher is not None:
         head += " Δ lidarseg | teacher gap closed (mIoU / lidarseg) |"
     head += " paired Δ mIoU (seeds) | mean > baseline + 2 std |"
     caption = f"Occ3D mIoU (%) on {split}, mean ± sample std over seeds (mask_camera); lidarseg mIoU likewise"
     if bar == bar:
-        caption += f"; baseline + 2 std = {bar:.2f} ({base:.2f} + 2 x {base_sd:.2f}, {n_base} seeds)"
+        caption += f"; {baseline} + 2 std = {bar:.2f} ({base:.2f} + 2 x {base_sd:.2f}, {n_base} seeds)"
     lines = [caption + "\n", head, "|" + " --- |" * head.count(" |")]
     if teacher is not None:
         lines.append(f"| teacher | the frozen LiDAR + camera teacher every distiller learns from | 0 | {teacher['miou']:.2f} | "
@@ -477,7 +479,7 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
         seeds = sorted(r["seed"] for r in rs)
         out[name] = {"seeds": seeds, "miou_mean": m, "miou_std": sd, "lidarseg_mean": lm, "lidarseg_std": lsd,
                      "miou": [r["miou"] for r in rs], "lidarseg": [r["lidarseg_miou"] for r in rs]}
-        other = name != "baseline"
+        other = name != baseline
         delta = diff(m, base) if other else "-"
         line = f"| {name} | {variants[name].get('about', '')} | {','.join(map(str, seeds))} | {fmt(m, sd)} | {delta} | {fmt(lm, lsd)} |"
         if teacher is not None:
@@ -520,6 +522,9 @@ def run(args: argparse.Namespace) -> int:
 
     variants, groups = load_variants(args.variants_file)
     names = variant_names(args.variants, variants, groups)
+    b = getattr(args, "baseline", "baseline")
+    if b not in variants:
+        raise SystemExit(f"--baseline {b!r}: no such variant; known: {sorted(variants)} (nothing written)")
     pretrained = getattr(args, "pretrain", False)
     if pretrained:  # every student (and the teacher's camera branch) from `radocc pretrain`
         variants = pretrained_variants(variants)
@@ -566,7 +571,7 @@ def run(args: argparse.Namespace) -> int:
     rows: dict[str, list[dict]] = {}
     cost = 0.0
     key = f"{eval_index.resolve()}:{args.split}"
-    for name in (["baseline"] if "baseline" in variants and "baseline" not in names else []) + names:
+    for name in ([b] if b in variants and b not in names else []) + names:
         for meta_path in sorted((out / "runs").glob(f"{name}-s*/run.json")):
             meta = json.loads(meta_path.read_text())
             if meta.get("variant") != name or key not in meta.get("evals", {}) or (name, meta.get("seed")) in left_out:
@@ -580,7 +585,7 @@ def run(args: argparse.Namespace) -> int:
     t_res = None
     if any(variants[n]["stage"] == "distill" for n in rows) and Path(teacher).exists():
         t_res = teacher_eval(Path(teacher), eval_index, args.split)
-    table, summary = summarize(rows, variants, f"{args.split} of {eval_index}", t_res)
+    table, summary = summarize(rows, variants, f"{args.split} of {eval_index}", t_res, baseline=b)
     stem = args.table or "ablation"
     (out / f"{stem}.md").write_text(table)
     t_json = None if t_res is None else {"ckpt": str(teacher), "miou": t_res["miou"], "lidarseg": t_res["lidarseg_miou"]}
@@ -590,7 +595,7 @@ def run(args: argparse.Namespace) -> int:
     if summary:
         from radocc.vis.figures import ablation_figure
 
-        ablation_figure(summary, out / f"{stem}.png", f"{args.split} of {eval_index}", t_json)
+        ablation_figure(summary, out / f"{stem}.png", f"{args.split} of {eval_index}", t_json, baseline=b)
     print()
     print(table)
     print(f"this sitting {(time.perf_counter() - started) / 60:.1f} min; all cached runs in the table cost "
@@ -614,6 +619,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="training steps per model (default: the preset's; a variant that sets max_steps keeps its own)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--table", default=None, help="table file stem (default: ablation)")
+    p.add_argument("--baseline", default="baseline", help="the variant the table's deltas, pairs and 2-std bar are "
+                                                          "taken against (its cached runs join the table)")
     p.add_argument("--variants-file", default=str(default_file))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--cached-only", action="store_true", help="train nothing: evaluate and tabulate the cached runs")

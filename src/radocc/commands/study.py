@@ -72,7 +72,7 @@ def _ablate_args(args: argparse.Namespace, world: Path, cached_only: bool) -> ar
     return argparse.Namespace(variants=args.variants, seeds=args.seeds, world=str(world), eval_index=None, split="val",
                               teacher=args.teacher, out=args.out, config=args.config, steps=args.steps,
                               threads=args.threads, table=args.table, variants_file=args.variants_file,
-                              quiet=args.quiet, cached_only=cached_only, pretrain=True)
+                              quiet=args.quiet, cached_only=cached_only, pretrain=True, baseline=args.baseline)
 
 
 def stages_to_run(base, names: list[str], variants: dict, seeds: list[str], out: Path, world: Path,
@@ -171,6 +171,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "for the study_hr world: it sees the students' images at its own camera size)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--table", default="study", help="table file stem in OUT")
+    p.add_argument("--baseline", default="baseline", help="the variant the table's deltas, pairs and 2-std bar are "
+                                                          "taken against")
     p.add_argument("--variants-file", default=str(default_file))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--cached-only", action="store_true",

@@ -80,13 +80,14 @@ def synth_frame_figure(images: dict, lidar_ego: np.ndarray, lidar_cls: np.ndarra
     plt.close(fig)
 
 
-def ablation_figure(summary: dict, out: Path, title: str = "", teacher: dict | None = None) -> dict[str, list[float]]:
+def ablation_figure(summary: dict, out: Path, title: str = "", teacher: dict | None = None,
+                    baseline: str = "baseline") -> dict[str, list[float]]:
     """An ablation table as a dot plot: mean over seeds (square) with the sample std, each seed a dot.
 
     ``summary`` is :func:`radocc.commands.ablate.summarize`'s second value: variant -> {"miou_mean",
     "miou_std", "lidarseg_mean", "lidarseg_std", "miou": [per seed], "lidarseg": [per seed], ...}; the
     means and stds are drawn as the table computed them. Two panels, Occ3D mIoU and lidarseg mIoU, each zoomed to its values (a bar
-    from zero would hide differences of tenths); the baseline's mean is a dashed line and its mean +- 2 std
+    from zero would hide differences of tenths); the ``baseline`` variant's mean is a dashed line and its mean +- 2 std
     (the issue's bar for a gain) a shaded band; ``teacher`` ({"miou", "lidarseg"}) adds the teacher's
     value as a dotted line. Returns, per panel, the means as drawn (read back from the axes), in the
     order of ``summary``.
@@ -99,15 +100,15 @@ def ablation_figure(summary: dict, out: Path, title: str = "", teacher: dict | N
         means = [summary[n][f"{key}_mean"] for n in names]
         stds = [summary[n][f"{key}_std"] if summary[n][f"{key}_std"] == summary[n][f"{key}_std"] else 0.0
                 for n in names]  # one seed: no spread to draw
-        if "baseline" in summary and means[names.index("baseline")] == means[names.index("baseline")]:
-            bm, bs = means[names.index("baseline")], stds[names.index("baseline")]
+        if baseline in summary and means[names.index(baseline)] == means[names.index(baseline)]:
+            bm, bs = means[names.index(baseline)], stds[names.index(baseline)]
             ax.axvline(bm, color="0.3", ls="--", lw=1)
             ax.axvspan(bm - 2 * bs, bm + 2 * bs, color="0.5", alpha=0.2, lw=0)
         if teacher is not None:
             ax.axvline(teacher[key], color="tab:red", ls=":", lw=1.2, label="teacher")
         for yi, n in zip(y, names):
             v = [x for x in summary[n].get(key, []) if x == x]
-            ax.plot(v, [yi] * len(v), ".", color="0.35" if n == "baseline" else "tab:blue", ms=5, alpha=0.7)
+            ax.plot(v, [yi] * len(v), ".", color="0.35" if n == baseline else "tab:blue", ms=5, alpha=0.7)
         line = ax.errorbar(means, y, xerr=stds, fmt="s", color="k", ms=5, capsize=3, lw=1)
         ax.set_xlabel(label)
         ax.grid(axis="x", alpha=0.3)
