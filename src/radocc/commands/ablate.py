@@ -522,9 +522,10 @@ def run(args: argparse.Namespace) -> int:
 
     variants, groups = load_variants(args.variants_file)
     names = variant_names(args.variants, variants, groups)
-    b = getattr(args, "baseline", "baseline")
-    if b not in variants:
+    b = getattr(args, "baseline", None)
+    if b is not None and b not in variants:
         raise SystemExit(f"--baseline {b!r}: no such variant; known: {sorted(variants)} (nothing written)")
+    b = b or "baseline"  # a variants file may have none: the table then has no reference row
     pretrained = getattr(args, "pretrain", False)
     if pretrained:  # every student (and the teacher's camera branch) from `radocc pretrain`
         variants = pretrained_variants(variants)
@@ -619,8 +620,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="training steps per model (default: the preset's; a variant that sets max_steps keeps its own)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--table", default=None, help="table file stem (default: ablation)")
-    p.add_argument("--baseline", default="baseline", help="the variant the table's deltas, pairs and 2-std bar are "
-                                                          "taken against (its cached runs join the table)")
+    p.add_argument("--baseline", default=None, help="the variant the table's deltas, pairs and 2-std bar are "
+                                                    "taken against (its cached runs join the table; default: baseline)")
     p.add_argument("--variants-file", default=str(default_file))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--cached-only", action="store_true", help="train nothing: evaluate and tabulate the cached runs")

@@ -171,8 +171,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "for the study_hr world: it sees the students' images at its own camera size)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--table", default="study", help="table file stem in OUT")
-    p.add_argument("--baseline", default="baseline", help="the variant the table's deltas, pairs and 2-std bar are "
-                                                          "taken against")
+    p.add_argument("--baseline", default=None, help="the variant the table's deltas, pairs and 2-std bar are "
+                                                    "taken against (default: baseline)")
     p.add_argument("--variants-file", default=str(default_file))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--cached-only", action="store_true",
