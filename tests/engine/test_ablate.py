@@ -210,6 +210,7 @@ def test_ablate_runs_caches_and_tabulates(world, tmp_path, capsys):
     # the table of a sitting without the baseline still has its cached runs as the reference row
     summary = json.loads((tmp_path / "abl" / "ablation.json").read_text())
     assert list(summary["variants"]) == ["baseline", "baseline_ft"] and summary["variants"]["baseline"]["seeds"] == [0, 1]
+    assert summary["baseline"] == "baseline"  # the reference row the deltas were taken against
 
 
 def test_init_must_name_a_variant_without_its_own_init(tmp_path):

@@ -591,7 +591,8 @@ def run(args: argparse.Namespace) -> int:
     (out / f"{stem}.md").write_text(table)
     t_json = None if t_res is None else {"ckpt": str(teacher), "miou": t_res["miou"], "lidarseg": t_res["lidarseg_miou"]}
     (out / f"{stem}.json").write_text(json.dumps({"steps": steps, "split": args.split, "eval_index": str(eval_index),
-                                                  "variants": summary, "teacher": t_json, "compute_seconds": cost},
+                                                  "baseline": b, "variants": summary, "teacher": t_json,
+                                                  "compute_seconds": cost},
                                                  indent=1))
     if summary:
         from radocc.vis.figures import ablation_figure
