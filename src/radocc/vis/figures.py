@@ -116,7 +116,7 @@ def ablation_figure(summary: dict, out: Path, title: str = "", teacher: dict | N
     axes[0, 0].set_yticks(y)
     axes[0, 0].set_yticklabels([f"{n} ({len(summary[n].get('miou', []))})" for n in names], fontsize=8)
     axes[0, 0].set_ylim(-0.6, len(names) - 0.4)
-    legend = "mean ± sample std over seeds (dots: seeds; band: baseline ± 2 std" + ("; dotted: teacher)" if teacher else ")")
+    legend = f"mean ± sample std over seeds (dots: seeds; band: {baseline} ± 2 std" + ("; dotted: teacher)" if teacher else ")")
     fig.suptitle(f"{title}: {legend}" if title else legend, fontsize=9)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110, bbox_inches="tight")
