@@ -450,9 +450,10 @@ def summarize(rows: dict[str, list[dict]], variants: dict, split: str, teacher: 
     def diff(v, b):
         return f"{v - b:+.2f}" if v == v and b == b else "-"
 
-    base, base_sd = ms([r["miou"] for r in rows.get(baseline, [])])
-    base_l = ms([r["lidarseg_miou"] for r in rows.get(baseline, [])])[0]
-    base_by_seed = {r["seed"]: r["miou"] for r in rows.get(baseline, []) if r["miou"] == r["miou"]}
+    ref = rows.get(baseline, [])
+    base, base_sd = ms([r["miou"] for r in ref])
+    base_l = ms([r["lidarseg_miou"] for r in ref])[0]
+    base_by_seed = {r["seed"]: r["miou"] for r in ref if r["miou"] == r["miou"]}
     n_base = len(base_by_seed)
     bar = base + 2 * base_sd if n_base > 1 else math.nan
     out = {}

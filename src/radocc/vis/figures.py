@@ -100,8 +100,9 @@ def ablation_figure(summary: dict, out: Path, title: str = "", teacher: dict | N
         means = [summary[n][f"{key}_mean"] for n in names]
         stds = [summary[n][f"{key}_std"] if summary[n][f"{key}_std"] == summary[n][f"{key}_std"] else 0.0
                 for n in names]  # one seed: no spread to draw
-        if baseline in summary and means[names.index(baseline)] == means[names.index(baseline)]:
-            bm, bs = means[names.index(baseline)], stds[names.index(baseline)]
+        i = names.index(baseline) if baseline in summary else None
+        if i is not None and means[i] == means[i]:
+            bm, bs = means[i], stds[i]
             ax.axvline(bm, color="0.3", ls="--", lw=1)
             ax.axvspan(bm - 2 * bs, bm + 2 * bs, color="0.5", alpha=0.2, lw=0)
         if teacher is not None:
